@@ -1,0 +1,5 @@
+import sys
+
+from ride_vo.cli import main
+
+sys.exit(main())

@@ -1,0 +1,88 @@
+"""The ``ride-vo`` command line: a thin layer over the library.
+
+Each sub-command lives in ``ride_vo/commands/<name>.py`` and defines ``HELP`` (one line),
+``add_arguments(parser)`` and ``main(args) -> int``. Those modules keep heavy imports
+(torch, gtsam, rerun) inside ``main`` so that ``ride-vo --help`` stays fast and torch-free.
+A sub-command whose module does not exist yet says so and exits non-zero.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import logging
+import sys
+
+from ride_vo import __version__
+from ride_vo.errors import RideVOError
+
+# name -> (one-line help used while the command is not built, issue that builds it)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "run": ("track a stereo sequence into a metric trajectory", "issue 6"),
+    "eval": ("the paper's experiments, trajectory accuracy", "issue 7"),
+    "train": ("self-supervised training of RIDE", "issue 5"),
+    "export": ("export a RIDE checkpoint to ONNX", "issue 4"),
+    "synth": ("render a synthetic endoscopic stereo sequence", "issue 3"),
+    "bench": ("runtime benchmarks", "issue 4 / issue 7"),
+}
+
+
+def _command_module(name: str):
+    modname = f"ride_vo.commands.{name}"
+    if importlib.util.find_spec(modname) is None:
+        return None
+    return importlib.import_module(modname)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="ride-vo",
+        description="Visual odometry for endoscopic stereo video on RIDE keypoints.",
+    )
+    parser.add_argument("--version", action="version", version=f"ride-vo {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (fallback_help, issue) in COMMANDS.items():
+        module = _command_module(name)
+        if module is None:
+            p = sub.add_parser(name, help=f"{fallback_help} (not available yet)")
+            p.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+            p.set_defaults(_main=_not_available(name, issue))
+        else:
+            p = sub.add_parser(name, help=module.HELP, description=module.HELP)
+            module.add_arguments(p)
+            p.set_defaults(_main=module.main)
+    return parser
+
+
+def _not_available(name: str, issue: str):
+    def main(args: argparse.Namespace) -> int:
+        print(f"ride-vo {name}: not available yet (planned in {issue})", file=sys.stderr)
+        return 3
+
+    return main
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
+    if args.command is None:
+        parser.print_help()
+        return 2
+    try:
+        return int(args._main(args) or 0)
+    except RideVOError as exc:
+        print(f"ride-vo {args.command}: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print(f"ride-vo {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,88 @@
+"""The reader interface every sequence format implements.
+
+Conventions (the whole package): pixel coordinates (x, y); camera frame x right, y down,
+z forward; poses are camera-to-world ``T_wc`` 4x4 in millimetres; depth in millimetres
+along the optical axis (z-depth).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class StereoCalibration:
+    """Raw (unrectified) calibration of a stereo endoscope.
+
+    ``R``, ``T`` map left-camera points into the right camera:
+    ``x_right = R @ x_left + T`` (as ``cv2.stereoCalibrate``), T in mm.
+    ``image_size`` is (width, height) in pixels. ``K_right``/``R``/``T`` are None for a
+    monocular sequence.
+    """
+
+    K_left: np.ndarray
+    D_left: np.ndarray
+    image_size: tuple[int, int]
+    K_right: np.ndarray | None = None
+    D_right: np.ndarray | None = None
+    R: np.ndarray | None = None
+    T: np.ndarray | None = None
+
+    @property
+    def is_stereo(self) -> bool:
+        return self.K_right is not None and self.R is not None and self.T is not None
+
+    @property
+    def baseline_mm(self) -> float:
+        return float(np.linalg.norm(self.T)) if self.T is not None else 0.0
+
+
+@dataclass
+class Frame:
+    """One time step of a sequence, as the file gives it (unrectified)."""
+
+    index: int
+    timestamp: float  # seconds
+    left: np.ndarray  # uint8, HxW (gray) or HxWx3 (BGR)
+    right: np.ndarray | None = None
+    depth_mm: np.ndarray | None = None  # HxW float32, left camera z-depth, NaN/0 = unknown
+    T_wc: np.ndarray | None = None  # 4x4 ground-truth pose, mm
+    meta: dict = field(default_factory=dict)
+
+
+class Sequence:
+    """Base class of the readers: ``len(seq)``, ``seq[i]`` and iteration in order.
+
+    Subclasses set ``self.name``, ``self.path``, ``self.calibration`` and implement
+    ``__len__`` and ``_load(i) -> Frame``. ``skipped`` records frames that could not be
+    read (index -> reason); iteration skips them with a warning rather than failing.
+    """
+
+    name: str
+    path: str
+    calibration: StereoCalibration
+
+    def __init__(self) -> None:
+        self.skipped: dict[int, str] = {}
+
+    def __len__(self) -> int:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _load(self, i: int) -> Frame:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def __getitem__(self, i: int) -> Frame:
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        return self._load(i)
+
+    def __iter__(self) -> Iterator[Frame]:
+        for i in range(len(self)):
+            yield self[i]
+
+    @property
+    def has_ground_truth(self) -> bool:
+        return False

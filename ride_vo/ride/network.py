@@ -1,0 +1,262 @@
+"""RIDE: a rotation-equivariant VGG-np-4 on the cyclic group C8 (paper, Method section).
+
+Layout (SiLK's VGG-np-4 with the RIDE changes): 4 blocks of two 5x5 steerable convs, no
+padding, no pooling, no bias, BatchNorm before ReLU; a keypoint head and a descriptor head
+(5x5 conv -> BN -> ReLU -> 1x1 conv) on the shared backbone. Nine 5x5 convs on every path
+shrink each side by 2 px, so an H x W input gives (H - 36) x (W - 36) maps and map pixel
+(u, v) sits at image pixel (u + 18, v + 18) (integer = pixel-centre coordinates, OpenCV's
+convention; add 0.5 for the corner-origin convention).
+
+Field layout (e2cnn): channel = field * G + g, the G channels of a regular field contiguous.
+Rotating the image counter-clockwise (as displayed) by k * 360/G degrees rolls each field by
++k along the group axis, so group alignment is ``roll(field, -argmax(V))``, where V is the
+first descriptor field (the orientation histogram).
+
+``SiLKNet`` is the upright baseline (SiLK-dagger): the same layout with ordinary 3x3 convs,
+conv -> ReLU -> BN with bias, 64-64-128-128 channels, 128-d descriptors, border 9 px.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+GROUP_ORDER = 8
+
+
+@dataclass(frozen=True)
+class RideConfig:
+    name: str
+    fields: tuple[int, int, int, int]  # regular fields per backbone block
+    head_fields: int  # fields of the 5x5 conv in each head
+    desc_fields: int  # C_D: descriptor fields (descriptor dim = C_D * G)
+    group_order: int = GROUP_ORDER
+    kernel_size: int = 5
+    equivariant: bool = True
+
+    @property
+    def descriptor_dim(self) -> int:
+        return self.desc_fields * (self.group_order if self.equivariant else 1)
+
+    @property
+    def border(self) -> int:
+        """Pixels lost per side: 9 convs, (k - 1) / 2 each."""
+        return 9 * (self.kernel_size - 1) // 2
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+CONFIGS: dict[str, RideConfig] = {
+    # the paper's RIDE: channels = fields x 8 = SiLK's 64, 64, 128, 128; 128-d descriptors
+    "ride": RideConfig("ride", (8, 8, 16, 16), 16, 16),
+    # RIDE-L: twice the fields, 256-d descriptors
+    "ride-l": RideConfig("ride-l", (16, 16, 32, 32), 32, 32),
+    # ours for CPU: half the fields everywhere (a quarter of the MACs), 64-d descriptors
+    "ride-t": RideConfig("ride-t", (4, 4, 8, 8), 8, 8),
+    # SiLK-dagger baseline: plain 3x3 convs, channels as SiLK's VGG-np-4
+    "silk": RideConfig("silk", (64, 64, 128, 128), 128, 128, 1, 3, False),
+    # a very small network for tests
+    "ride-tiny": RideConfig("ride-tiny", (1, 1, 2, 2), 2, 2),
+    "silk-tiny": RideConfig("silk-tiny", (8, 8, 16, 16), 16, 16, 1, 3, False),
+}
+
+
+def get_config(name_or_config: str | RideConfig | dict) -> RideConfig:
+    if isinstance(name_or_config, RideConfig):
+        return name_or_config
+    if isinstance(name_or_config, dict):
+        d = dict(name_or_config)
+        d["fields"] = tuple(d["fields"])
+        return RideConfig(**d)
+    try:
+        return CONFIGS[name_or_config]
+    except KeyError:
+        raise ValueError(
+            f"unknown network configuration {name_or_config!r}; choose from {sorted(CONFIGS)}"
+        ) from None
+
+
+class RideNet(nn.Module):
+    """Steerable backbone + heads. ``forward`` returns
+    ``(score_logits [B,1,H',W'], desc_raw [B,C_D,G,H',W'])``: keypoint logits after group
+    max-pooling, and the unaligned descriptor fields (field 0 = orientation histogram logits).
+    """
+
+    def __init__(self, config: str | RideConfig = "ride") -> None:
+        super().__init__()
+        from e2cnn import gspaces
+        from e2cnn import nn as enn
+
+        self.config = cfg = get_config(config)
+        if not cfg.equivariant:
+            raise ValueError(f"{cfg.name} is not an equivariant configuration; use SiLKNet")
+        self.gspace = gs = gspaces.Rot2dOnR2(N=cfg.group_order)
+        k = cfg.kernel_size
+
+        def regular(n: int):
+            return enn.FieldType(gs, n * [gs.regular_repr])
+
+        def conv_bn_relu(t_in, t_out, ks):
+            return [
+                enn.R2Conv(t_in, t_out, kernel_size=ks, padding=0, bias=False),
+                enn.InnerBatchNorm(t_out),
+                enn.ReLU(t_out, inplace=True),
+            ]
+
+        self.in_type = enn.FieldType(gs, [gs.trivial_repr])
+        layers = []
+        t = self.in_type
+        for n in cfg.fields:
+            for _ in range(2):
+                t_out = regular(n)
+                layers += conv_bn_relu(t, t_out, k)
+                t = t_out
+        self.backbone = enn.SequentialModule(*layers)
+        head_t = regular(cfg.head_fields)
+        self.keypoint_head = enn.SequentialModule(
+            *conv_bn_relu(t, head_t, k),
+            enn.R2Conv(head_t, regular(1), kernel_size=1, padding=0, bias=False),
+        )
+        self.descriptor_head = enn.SequentialModule(
+            *conv_bn_relu(t, head_t, k),
+            enn.R2Conv(head_t, regular(cfg.desc_fields), kernel_size=1, padding=0, bias=False),
+        )
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        from e2cnn import nn as enn
+
+        G = self.config.group_order
+        f = self.backbone(enn.GeometricTensor(x, self.in_type))
+        k = self.keypoint_head(f).tensor  # B, G, H', W'
+        d = self.descriptor_head(f).tensor  # B, C_D*G, H', W'
+        B, _, H, W = d.shape
+        score_logits = k.amax(dim=1, keepdim=True)  # group pooling
+        return score_logits, d.view(B, self.config.desc_fields, G, H, W)
+
+    def export_plain(self) -> PlainRideNet:
+        """The same network as plain Conv2d/BatchNorm2d/ReLU (eval mode, identical output)."""
+        self.eval()
+        return PlainRideNet(
+            self.config,
+            self.backbone.export(),
+            self.keypoint_head.export(),
+            self.descriptor_head.export(),
+        ).eval()
+
+
+class PlainRideNet(nn.Module):
+    """RIDE after ``e2cnn`` export: ordinary convolutions, same outputs as ``RideNet``."""
+
+    def __init__(self, config: RideConfig, backbone, keypoint_head, descriptor_head) -> None:
+        super().__init__()
+        self.config = config
+        self.backbone = backbone
+        self.keypoint_head = keypoint_head
+        self.descriptor_head = descriptor_head
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        G = self.config.group_order
+        f = self.backbone(x)
+        k = self.keypoint_head(f)
+        d = self.descriptor_head(f)
+        B, _, H, W = d.shape
+        return k.amax(dim=1, keepdim=True), d.view(B, self.config.desc_fields, G, H, W)
+
+
+class SiLKNet(nn.Module):
+    """SiLK-dagger: VGG-np-4 with 3x3 convs (conv -> ReLU -> BN, bias), upright descriptors.
+
+    Same output signature as ``RideNet`` with G = 1 and no orientation field semantics.
+    """
+
+    def __init__(self, config: str | RideConfig = "silk") -> None:
+        super().__init__()
+        self.config = cfg = get_config(config)
+        if cfg.equivariant:
+            raise ValueError(f"{cfg.name} is an equivariant configuration; use RideNet")
+        k = cfg.kernel_size
+
+        def conv_relu_bn(c_in, c_out):
+            return [nn.Conv2d(c_in, c_out, k, padding=0, bias=True), nn.ReLU(True), nn.BatchNorm2d(c_out)]
+
+        layers, c = [], 1
+        for n in cfg.fields:
+            for _ in range(2):
+                layers += conv_relu_bn(c, n)
+                c = n
+        self.backbone = nn.Sequential(*layers)
+        self.keypoint_head = nn.Sequential(*conv_relu_bn(c, cfg.head_fields), nn.Conv2d(cfg.head_fields, 1, 1))
+        self.descriptor_head = nn.Sequential(
+            *conv_relu_bn(c, cfg.head_fields), nn.Conv2d(cfg.head_fields, cfg.desc_fields, 1)
+        )
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        f = self.backbone(x)
+        k = self.keypoint_head(f)
+        d = self.descriptor_head(f)
+        B, C, H, W = d.shape
+        return k, d.view(B, C, 1, H, W)
+
+    def export_plain(self) -> SiLKNet:
+        return self.eval()
+
+
+def build_model(config: str | RideConfig | dict) -> nn.Module:
+    """A fresh ``RideNet`` or ``SiLKNet`` for a configuration name (see ``CONFIGS``)."""
+    cfg = get_config(config)
+    return RideNet(cfg) if cfg.equivariant else SiLKNet(cfg)
+
+
+# ---- orientation and group alignment (pure tensor functions, ONNX-exportable) ----------
+
+
+def orientation_index(desc_raw: torch.Tensor) -> torch.Tensor:
+    """argmax of the orientation histogram (field 0): [B,C_D,G,H,W] -> [B,H,W] int64."""
+    return desc_raw[:, 0].argmax(dim=1)
+
+
+def align_descriptors(desc_raw: torch.Tensor, orient: torch.Tensor) -> torch.Tensor:
+    """Group alignment: roll every field by -orient along the group axis, flatten.
+
+    desc_raw [B,C_D,G,H,W], orient [B,H,W] integer shifts -> [B, C_D*G, H, W] (not yet
+    normalised). ``aligned[:, f, g] = desc_raw[:, f, (g + orient) % G]``.
+    """
+    B, C, G, H, W = desc_raw.shape
+    g = torch.arange(G, device=desc_raw.device).view(1, 1, G, 1, 1)
+    idx = (g + orient.view(B, 1, 1, H, W)) % G
+    aligned = torch.gather(desc_raw, 2, idx.expand(B, C, G, H, W))
+    return aligned.reshape(B, C * G, H, W)
+
+
+def dense_outputs(model: nn.Module, image: torch.Tensor):
+    """Inference outputs: score map (sigmoid) [B,1,H',W'], orientation index [B,H',W'],
+    L2-normalised aligned descriptors [B,D,H',W']."""
+    logits, raw = model(image)
+    if raw.shape[2] > 1:
+        orient = orientation_index(raw)
+        desc = align_descriptors(raw, orient)
+    else:
+        orient = torch.zeros_like(logits[:, 0], dtype=torch.long)
+        desc = raw.flatten(1, 2)
+    return torch.sigmoid(logits), orient, F.normalize(desc, dim=1)
+
+
+def count_macs_per_pixel(config: str | RideConfig) -> float:
+    """Multiply-accumulates per output pixel of the dense network (convolutions only)."""
+    cfg = get_config(config)
+    G = cfg.group_order if cfg.equivariant else 1
+    k2 = cfg.kernel_size**2
+    macs, c = 0.0, 1
+    for n in cfg.fields:
+        for _ in range(2):
+            macs += c * n * G * k2
+            c = n * G
+    h = cfg.head_fields * G
+    macs += 2 * c * h * k2  # two heads' 5x5 convs
+    macs += h * (1 if not cfg.equivariant else G)  # keypoint 1x1
+    macs += h * cfg.desc_fields * G  # descriptor 1x1
+    return macs

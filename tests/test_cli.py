@@ -1,0 +1,28 @@
+import subprocess
+import sys
+
+from ride_vo import __version__
+from ride_vo.cli import COMMANDS, main
+
+
+def test_version(capsys):
+    try:
+        main(["--version"])
+    except SystemExit as e:
+        assert e.code == 0
+    assert __version__ in capsys.readouterr().out
+
+
+def test_help_lists_every_subcommand():
+    out = subprocess.run(
+        [sys.executable, "-m", "ride_vo", "--help"], capture_output=True, text=True, check=True
+    ).stdout
+    for name in ["run", "eval", "train", "export", "synth", "bench"]:
+        assert name in out
+    assert set(COMMANDS) == {"run", "eval", "train", "export", "synth", "bench"}
+
+
+def test_help_does_not_import_torch():
+    code = "import sys; from ride_vo.cli import build_parser; build_parser(); print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

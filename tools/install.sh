@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# Create .venv and install ride-vo with the training and test extras.
+# torch is pinned to 2.13.0 first: on the project's machines that is a CPU build on disk;
+# an unpinned torch would pull a multi-GB CUDA build.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python3}
+[ -x .venv/bin/python ] || "$PY" -m venv .venv
+.venv/bin/python -m pip install -q --upgrade pip
+.venv/bin/python -m pip install -q "torch==2.13.0"
+.venv/bin/python -m pip install -q -e ".[train,test]"
+echo "ride-vo installed in .venv ($(.venv/bin/ride-vo --version))"
