@@ -1,0 +1,99 @@
+"""Known-answer tests for ride_vo.geometry: MAGSAC++ essential pose, PnP, helpers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ride_vo import geometry as g
+
+K = np.array([[500.0, 0, 320], [0, 500.0, 256], [0, 0, 1]])
+
+
+def _scene(n: int = 300, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    # points 40-90 mm in front of camera 0, inside its view
+    z = rng.uniform(40, 90, n)
+    uv = np.c_[rng.uniform(20, 620, n), rng.uniform(20, 490, n)]
+    return g.backproject(K, uv, z)
+
+
+def _motion() -> np.ndarray:
+    R = g.rodrigues_to_matrix(np.radians([2.0, -3.0, 4.0]))
+    return g.se3(R, [1.5, -0.8, 0.6])  # T_10 (camera 0 -> camera 1), mm
+
+
+def _views(noise: float = 0.3, outliers: float = 0.2, seed: int = 1):
+    rng = np.random.default_rng(seed)
+    X0 = _scene()
+    T10 = _motion()
+    p0, _ = g.project(K, X0)
+    p1, _ = g.project(K, g.transform_points(T10, X0))
+    p0 = p0 + rng.normal(0, noise, p0.shape)
+    p1 = p1 + rng.normal(0, noise, p1.shape)
+    bad = rng.random(len(p0)) < outliers
+    p1[bad] = rng.uniform([0, 0], [640, 512], (bad.sum(), 2))
+    return X0, T10, p0, p1, bad
+
+
+def test_se3_helpers_round_trip():
+    T = _motion()
+    assert np.allclose(T @ g.inv_se3(T), np.eye(4), atol=1e-12)
+    R = g.rodrigues_to_matrix([0, 0, np.radians(30)])
+    assert g.rotation_angle_deg(R) == pytest.approx(30.0)
+    X = _scene(10)
+    uv, z = g.project(K, X)
+    assert np.allclose(g.backproject(K, uv, z), X)
+    depth = g.disparity_to_depth(np.array([10.0, 0.0, -1.0]), 500.0, 4.0)
+    assert depth[0] == pytest.approx(200.0) and np.isnan(depth[1:]).all()
+
+
+def test_essential_pose_magsac_recovers_known_motion():
+    _, T10, p0, p1, bad = _views()
+    rel = g.essential_pose(p0, p1, K, threshold_px=1.0)
+    assert rel.ok
+    assert g.rotation_angle_deg(rel.R @ T10[:3, :3].T) < 0.3
+    t_true = T10[:3, 3] / np.linalg.norm(T10[:3, 3])
+    assert g.angle_between_deg(rel.t_dir, t_true) < 3.0
+    # outliers are rejected, most inliers kept
+    assert rel.inliers[bad].mean() < 0.1
+    assert rel.inliers[~bad].mean() > 0.8
+
+
+def test_essential_pose_fails_cleanly_on_too_few_points():
+    rel = g.essential_pose(np.zeros((4, 2)), np.zeros((4, 2)), K)
+    assert not rel.ok and rel.n_inliers == 0
+
+
+def test_pnp_recovers_metric_pose_and_agrees_with_essential():
+    X0, T10, p0, p1, bad = _views()
+    res = g.pnp_pose(X0, p1, K, threshold_px=2.0)
+    assert res.ok
+    assert g.rotation_angle_deg(res.T_cr[:3, :3] @ T10[:3, :3].T) < 0.2
+    assert np.linalg.norm(res.T_cr[:3, 3] - T10[:3, 3]) < 0.1  # mm
+    assert res.inliers[bad].mean() < 0.1 and res.inliers[~bad].mean() > 0.9
+    rel = g.essential_pose(p0, p1, K)
+    chk = g.check_poses(res.T_cr, rel)
+    assert chk.consistent and chk.rotation_diff_deg < 0.5
+    # a wrong rotation is flagged
+    wrong = g.se3(g.rodrigues_to_matrix(np.radians([0, 0, 10])) @ res.T_cr[:3, :3], res.T_cr[:3, 3])
+    assert not g.check_poses(wrong, rel).consistent
+
+
+def test_reprojection_and_parallax():
+    X0, T10, p0, p1, _ = _views(noise=0.0, outliers=0.0)
+    assert g.reprojection_errors(K, T10, X0, p1).max() < 1e-6
+    # a pure rotation leaves no parallax after compensation
+    R = T10[:3, :3]
+    p1r, _ = g.project(K, X0 @ R.T)
+    assert g.median_parallax_px(p0, p1r, K, R) < 1e-6
+    assert g.median_parallax_px(p0, p1, K, R) > 1.0
+
+
+def test_umeyama_recovers_similarity():
+    X = _scene(50)
+    T = _motion()
+    Y = 2.0 * g.transform_points(g.se3(T[:3, :3], [0, 0, 0]), X) + T[:3, 3]
+    A, s = g.umeyama_alignment(X, Y, with_scale=True)
+    assert s == pytest.approx(2.0)
+    assert np.allclose(A[:3, :3], T[:3, :3], atol=1e-9)
