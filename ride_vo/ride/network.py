@@ -55,8 +55,9 @@ CONFIGS: dict[str, RideConfig] = {
     "ride": RideConfig("ride", (8, 8, 16, 16), 16, 16),
     # RIDE-L: twice the fields, 256-d descriptors
     "ride-l": RideConfig("ride-l", (16, 16, 32, 32), 32, 32),
-    # ours for CPU: half the fields everywhere (a quarter of the MACs), 64-d descriptors
-    "ride-t": RideConfig("ride-t", (4, 4, 8, 8), 8, 8),
+    # ours for CPU: half the fields (heads 7 fields, so that the MACs stay under a quarter of
+    # ride's: with heads of 8 the first conv and the keypoint 1x1 make it 25.03 %), 64-d
+    "ride-t": RideConfig("ride-t", (4, 4, 8, 8), 7, 8),
     # SiLK-dagger baseline: plain 3x3 convs, channels as SiLK's VGG-np-4
     "silk": RideConfig("silk", (64, 64, 128, 128), 128, 128, 1, 3, False),
     # a very small network for tests
@@ -181,7 +182,11 @@ class SiLKNet(nn.Module):
         k = cfg.kernel_size
 
         def conv_relu_bn(c_in, c_out):
-            return [nn.Conv2d(c_in, c_out, k, padding=0, bias=True), nn.ReLU(True), nn.BatchNorm2d(c_out)]
+            return [
+                nn.Conv2d(c_in, c_out, k, padding=0, bias=True),
+                nn.ReLU(True),
+                nn.BatchNorm2d(c_out),
+            ]
 
         layers, c = [], 1
         for n in cfg.fields:
@@ -189,7 +194,9 @@ class SiLKNet(nn.Module):
                 layers += conv_relu_bn(c, n)
                 c = n
         self.backbone = nn.Sequential(*layers)
-        self.keypoint_head = nn.Sequential(*conv_relu_bn(c, cfg.head_fields), nn.Conv2d(cfg.head_fields, 1, 1))
+        self.keypoint_head = nn.Sequential(
+            *conv_relu_bn(c, cfg.head_fields), nn.Conv2d(cfg.head_fields, 1, 1)
+        )
         self.descriptor_head = nn.Sequential(
             *conv_relu_bn(c, cfg.head_fields), nn.Conv2d(cfg.head_fields, cfg.desc_fields, 1)
         )
@@ -245,18 +252,86 @@ def dense_outputs(model: nn.Module, image: torch.Tensor):
     return torch.sigmoid(logits), orient, F.normalize(desc, dim=1)
 
 
-def count_macs_per_pixel(config: str | RideConfig) -> float:
-    """Multiply-accumulates per output pixel of the dense network (convolutions only)."""
+def _conv_layers(config: str | RideConfig) -> list[tuple[int, int, int, int]]:
+    """Every convolution of the dense network as (c_in, c_out, kernel, depth) where depth is
+    the number of size-reducing convs before it (its output is input - 2*depth*r - 2r)."""
     cfg = get_config(config)
     G = cfg.group_order if cfg.equivariant else 1
-    k2 = cfg.kernel_size**2
-    macs, c = 0.0, 1
+    k = cfg.kernel_size
+    layers, c, depth = [], 1, 0
     for n in cfg.fields:
         for _ in range(2):
-            macs += c * n * G * k2
-            c = n * G
+            layers.append((c, n * G, k, depth))
+            c, depth = n * G, depth + 1
     h = cfg.head_fields * G
-    macs += 2 * c * h * k2  # two heads' 5x5 convs
-    macs += h * (1 if not cfg.equivariant else G)  # keypoint 1x1
-    macs += h * cfg.desc_fields * G  # descriptor 1x1
-    return macs
+    layers.append((c, h, k, depth))  # keypoint head 5x5
+    layers.append((h, G, 1, depth + 1))  # keypoint 1x1 (G channels, then group pooling)
+    layers.append((c, h, k, depth))  # descriptor head 5x5
+    layers.append((h, cfg.desc_fields * G, 1, depth + 1))  # descriptor 1x1
+    return layers
+
+
+def count_macs_per_pixel(config: str | RideConfig) -> float:
+    """Multiply-accumulates per output pixel of the dense network (convolutions only),
+    ignoring that early layers' maps are slightly larger (see ``count_macs``)."""
+    return float(sum(ci * co * k * k for ci, co, k, _ in _conv_layers(config)))
+
+
+def count_macs(config: str | RideConfig, height: int, width: int) -> int:
+    """Exact multiply-accumulates of the convolutions for one ``height`` x ``width`` input
+    (every conv evaluated on its own, larger-than-final output map)."""
+    cfg = get_config(config)
+    r = (cfg.kernel_size - 1) // 2
+    total = 0
+    for ci, co, k, depth in _conv_layers(cfg):
+        shrink = 2 * r * depth + (k - 1)
+        total += ci * co * k * k * max(height - shrink, 0) * max(width - shrink, 0)
+    return total
+
+
+def count_parameters(model: nn.Module) -> int:
+    """Learnable parameters (for ``RideNet``: the steerable basis coefficients + BatchNorm
+    affine; the exported plain network has more weights, tied by the constraint)."""
+    return int(sum(p.numel() for p in model.parameters() if p.requires_grad))
+
+
+def describe_configs(names: list[str] | None = None) -> list[dict]:
+    """Parameter counts and MACs of each configuration (builds each network once).
+
+    Returns dicts with name, descriptor_dim, border (px per side), params (learnable),
+    plain_params (weights of the exported plain network), macs_per_mpix (dense count per
+    megapixel of output, in GMAC), macs_640x512 (exact, GMAC) and ratio_to_ride.
+    """
+    names = list(CONFIGS) if names is None else names
+    ride_macs = count_macs_per_pixel("ride")
+    rows = []
+    for name in names:
+        cfg = get_config(name)
+        model = build_model(cfg).eval()
+        plain = model.export_plain()
+        rows.append(
+            {
+                "name": cfg.name,
+                "descriptor_dim": cfg.descriptor_dim,
+                "border": cfg.border,
+                "params": count_parameters(model),
+                "plain_params": int(sum(p.numel() for p in plain.parameters())),
+                "macs_per_mpix": count_macs_per_pixel(cfg) * 1e6 / 1e9,
+                "macs_640x512": count_macs(cfg, 512, 640) / 1e9,
+                "ratio_to_ride": count_macs_per_pixel(cfg) / ride_macs,
+            }
+        )
+    return rows
+
+
+def format_config_table(rows: list[dict]) -> str:
+    """A plain-text table of ``describe_configs`` rows."""
+    head = f"{'config':<10} {'D':>4} {'border':>6} {'params':>10} {'plain':>10} {'GMAC/Mpx':>9} {'GMAC@640x512':>13} {'x ride':>7}"
+    lines = [head]
+    for r in rows:
+        lines.append(
+            f"{r['name']:<10} {r['descriptor_dim']:>4} {r['border']:>6} {r['params']:>10,} "
+            f"{r['plain_params']:>10,} {r['macs_per_mpix']:>9.1f} {r['macs_640x512']:>13.1f} "
+            f"{r['ratio_to_ride']:>7.3f}"
+        )
+    return "\n".join(lines)
