@@ -1,0 +1,343 @@
+"""Descriptor matching: mutual nearest neighbour, ratio test, dual-softmax; GMS filtering.
+
+``match(f0, f1, method="mnn" | "ratio" | "dual_softmax", **options) -> (M, 2) int64``
+index pairs (row i of f0, row j of f1), sorted by the f0 index. ``f0``/``f1`` are
+:class:`ride_vo.features.base.Features` or raw (N, D) descriptor arrays.
+
+Metrics: float descriptors are compared by cosine similarity (rows are L2-normalised
+here, so unnormalised input is fine); the distance reported is the Euclidean distance of
+the unit vectors, sqrt(2 - 2 cos), in [0, 2]. uint8 descriptors are packed bit strings
+(ORB, AKAZE) compared by Hamming distance in bits. Dual-softmax on binary descriptors uses
+the cosine of their +-1 bit vectors, 1 - 2 * hamming / bits.
+
+Memory is bounded: the N0 x N1 score matrix is never formed; rows are processed in blocks
+of about ``block_elements`` (default 2**23, ~32 MB of float32 per block), so 10000 x 10000
+runs in a few hundred MB at most. numpy only (plus OpenCV for GMS).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+
+from ride_vo.features.base import Features
+
+METHODS = ("mnn", "ratio", "dual_softmax")
+DEFAULT_BLOCK_ELEMENTS = 1 << 23
+
+__all__ = ["METHODS", "gms_filter", "match", "match_dual_softmax", "match_mnn", "match_ratio"]
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _descriptors(f: Features | np.ndarray) -> np.ndarray:
+    d = f.descriptors if isinstance(f, Features) else np.asarray(f)
+    if d.ndim != 2:
+        raise ValueError(f"descriptors must be (N, D), got shape {d.shape}")
+    return d
+
+
+class _Metric:
+    """Similarity blocks for one descriptor pair; larger similarity = better match.
+
+    float: similarity = cosine. binary: similarity = -hamming (bits), computed exactly as
+    (bits - <a, b>) / 2 with a, b in {-1, +1} (float32 integer arithmetic is exact here).
+    """
+
+    def __init__(self, d0: np.ndarray, d1: np.ndarray) -> None:
+        if d0.shape[1] != d1.shape[1]:
+            raise ValueError(f"descriptor sizes differ: {d0.shape[1]} vs {d1.shape[1]}")
+        b0, b1 = d0.dtype == np.uint8, d1.dtype == np.uint8
+        if b0 != b1:
+            raise ValueError(f"cannot match {d0.dtype} descriptors against {d1.dtype}")
+        self.binary = b0
+        if self.binary:
+            self.bits = 8 * d0.shape[1]
+            self.a = _pm1(d0)
+            self.b = _pm1(d1)
+        else:
+            self.a = _unit(d0)
+            self.b = _unit(d1)
+        self.bt = np.ascontiguousarray(self.b.T)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.a.shape[0], self.b.shape[0]
+
+    def block(self, r0: int, r1: int) -> np.ndarray:
+        dot = self.a[r0:r1] @ self.bt
+        if self.binary:
+            # -hamming = (<a, b> - bits) / 2
+            dot -= self.bits
+            dot *= 0.5
+        return dot
+
+    def cosine_block(self, r0: int, r1: int) -> np.ndarray:
+        dot = self.a[r0:r1] @ self.bt
+        if self.binary:
+            dot *= 1.0 / self.bits
+        return dot
+
+    def distance(self, sim: np.ndarray) -> np.ndarray:
+        """Similarity -> distance (Hamming bits, or Euclidean between unit vectors)."""
+        if self.binary:
+            return -sim
+        return np.sqrt(np.maximum(2.0 - 2.0 * sim, 0.0))
+
+
+def _unit(d: np.ndarray) -> np.ndarray:
+    d = np.asarray(d, np.float32)
+    n = np.linalg.norm(d, axis=1, keepdims=True)
+    return np.ascontiguousarray(d / np.maximum(n, 1e-12), dtype=np.float32)
+
+
+def _pm1(d: np.ndarray) -> np.ndarray:
+    bits = np.unpackbits(np.ascontiguousarray(d, np.uint8), axis=1).astype(np.float32)
+    bits *= 2.0
+    bits -= 1.0
+    return bits
+
+
+def _blocks(n0: int, n1: int, block_elements: int | None) -> Iterator[tuple[int, int]]:
+    per = max(1, int(block_elements or DEFAULT_BLOCK_ELEMENTS) // max(n1, 1))
+    for r0 in range(0, n0, per):
+        yield r0, min(n0, r0 + per)
+
+
+def _empty(return_scores: bool) -> Any:
+    m = np.zeros((0, 2), np.int64)
+    return (m, np.zeros(0, np.float32)) if return_scores else m
+
+
+def _out(i: np.ndarray, j: np.ndarray, s: np.ndarray, return_scores: bool) -> Any:
+    m = np.stack([i, j], axis=1).astype(np.int64).reshape(-1, 2)
+    return (m, s.astype(np.float32)) if return_scores else m
+
+
+def _row_col_best(
+    metric: _Metric, block_elements: int | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Row argmax, row max and column argmax of the similarity, blockwise over rows."""
+    n0, n1 = metric.shape
+    row_arg = np.empty(n0, np.int64)
+    row_max = np.empty(n0, np.float32)
+    col_max = np.full(n1, -np.inf, np.float32)
+    col_arg = np.zeros(n1, np.int64)
+    for r0, r1 in _blocks(n0, n1, block_elements):
+        s = metric.block(r0, r1)
+        a = s.argmax(1)
+        row_arg[r0:r1] = a
+        row_max[r0:r1] = s[np.arange(r1 - r0), a]
+        ca = s.argmax(0)
+        cm = s[ca, np.arange(n1)]
+        better = cm > col_max  # strict: the first row wins ties, as a dense argmax would
+        col_max[better] = cm[better]
+        col_arg[better] = ca[better] + r0
+    return row_arg, row_max, col_arg
+
+
+# ----------------------------------------------------------------------------- matchers
+
+
+def match_mnn(
+    f0: Features | np.ndarray,
+    f1: Features | np.ndarray,
+    max_distance: float | None = None,
+    return_scores: bool = False,
+    block_elements: int | None = None,
+) -> Any:
+    """Mutual nearest neighbours; optional ``max_distance`` (Hamming bits for binary,
+    Euclidean distance of unit vectors for float). Scores: the distances."""
+    metric = _Metric(_descriptors(f0), _descriptors(f1))
+    n0, n1 = metric.shape
+    if n0 == 0 or n1 == 0:
+        return _empty(return_scores)
+    row_arg, row_max, col_arg = _row_col_best(metric, block_elements)
+    i = np.flatnonzero(col_arg[row_arg] == np.arange(n0))
+    dist = metric.distance(row_max[i])
+    if max_distance is not None:
+        ok = dist <= max_distance
+        i, dist = i[ok], dist[ok]
+    return _out(i, row_arg[i], dist, return_scores)
+
+
+def match_ratio(
+    f0: Features | np.ndarray,
+    f1: Features | np.ndarray,
+    ratio: float = 0.8,
+    mutual: bool = False,
+    max_distance: float | None = None,
+    return_scores: bool = False,
+    block_elements: int | None = None,
+) -> Any:
+    """Lowe's ratio test: keep i -> nn(i) when d1 < ratio * d2 (distances as in the module
+    docstring; strict, so a row with two equally near candidates is rejected). With one
+    candidate only, d2 is infinite. ``mutual=True`` also requires nn(nn(i)) = i.
+    Scores: the ratios d1 / d2."""
+    metric = _Metric(_descriptors(f0), _descriptors(f1))
+    n0, n1 = metric.shape
+    if n0 == 0 or n1 == 0:
+        return _empty(return_scores)
+    nn = np.empty(n0, np.int64)
+    d1 = np.empty(n0, np.float32)
+    d2 = np.full(n0, np.inf, np.float32)
+    col_max = np.full(n1, -np.inf, np.float32)
+    col_arg = np.zeros(n1, np.int64)
+    for r0, r1 in _blocks(n0, n1, block_elements):
+        s = metric.block(r0, r1)
+        rows = np.arange(r1 - r0)
+        if n1 >= 2:
+            top2 = np.argpartition(-s, 1, axis=1)[:, :2]
+            v = s[rows[:, None], top2]
+            first = v[:, 1] > v[:, 0]
+            best = np.where(first, top2[:, 1], top2[:, 0])
+            sb = np.where(first, v[:, 1], v[:, 0])
+            ss = np.where(first, v[:, 0], v[:, 1])
+            d2[r0:r1] = metric.distance(ss)
+        else:
+            best = np.zeros(r1 - r0, np.int64)
+            sb = s[:, 0]
+        nn[r0:r1] = best
+        d1[r0:r1] = metric.distance(sb)
+        if mutual:
+            ca = s.argmax(0)
+            cm = s[ca, np.arange(n1)]
+            better = cm > col_max
+            col_max[better] = cm[better]
+            col_arg[better] = ca[better] + r0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.where(np.isinf(d2), 0.0, d1 / d2)
+    ok = d1 < ratio * d2
+    if mutual:
+        ok &= col_arg[nn] == np.arange(n0)
+    if max_distance is not None:
+        ok &= d1 <= max_distance
+    i = np.flatnonzero(ok)
+    return _out(i, nn[i], r[i], return_scores)
+
+
+def match_dual_softmax(
+    f0: Features | np.ndarray,
+    f1: Features | np.ndarray,
+    temperature: float = 0.1,
+    threshold: float = 0.9,
+    return_scores: bool = False,
+    block_elements: int | None = None,
+) -> Any:
+    """Dual-softmax (SiLK, RIDE: temperature 0.1, threshold 0.9).
+
+    S = cosine similarity, P = softmax_rows(S / t) * softmax_cols(S / t); keep (i, j) when
+    j = argmax_j P[i], i = argmax_i P[:, j] and P[i, j] > threshold. Two blockwise passes:
+    the first gives exact row and (online, max-shifted) column log-sum-exps, the second
+    log P = 2 S / t - lse_row[i] - lse_col[j]. Scores: P of the kept pairs.
+    """
+    if temperature <= 0:
+        raise ValueError(f"temperature must be > 0, got {temperature}")
+    metric = _Metric(_descriptors(f0), _descriptors(f1))
+    n0, n1 = metric.shape
+    if n0 == 0 or n1 == 0:
+        return _empty(return_scores)
+    inv_t = 1.0 / float(temperature)
+    lse_row = np.empty(n0, np.float64)
+    col_m = np.full(n1, -np.inf, np.float64)
+    col_s = np.zeros(n1, np.float64)
+    blocks = list(_blocks(n0, n1, block_elements))
+    for r0, r1 in blocks:
+        z = metric.cosine_block(r0, r1)
+        z *= inv_t
+        rm = z.max(1, keepdims=True)
+        lse_row[r0:r1] = rm[:, 0] + np.log(np.exp(z - rm).sum(1, dtype=np.float64))
+        bm = z.max(0).astype(np.float64)
+        new_m = np.maximum(col_m, bm)
+        z -= new_m[None, :].astype(np.float32)
+        np.exp(z, out=z)
+        col_s = col_s * np.exp(col_m - new_m) + z.sum(0, dtype=np.float64)
+        col_m = new_m
+    lse_col = (col_m + np.log(col_s)).astype(np.float32)
+    lse_row32 = lse_row.astype(np.float32)
+    row_arg = np.empty(n0, np.int64)
+    row_best = np.empty(n0, np.float32)
+    col_best = np.full(n1, -np.inf, np.float32)
+    col_arg = np.zeros(n1, np.int64)
+    for r0, r1 in blocks:
+        lp = metric.cosine_block(r0, r1)
+        lp *= 2.0 * inv_t
+        lp -= lse_row32[r0:r1, None]
+        lp -= lse_col[None, :]
+        a = lp.argmax(1)
+        row_arg[r0:r1] = a
+        row_best[r0:r1] = lp[np.arange(r1 - r0), a]
+        ca = lp.argmax(0)
+        cm = lp[ca, np.arange(n1)]
+        better = cm > col_best
+        col_best[better] = cm[better]
+        col_arg[better] = ca[better] + r0
+    p = np.exp(row_best)
+    ok = (col_arg[row_arg] == np.arange(n0)) & (p > threshold)
+    i = np.flatnonzero(ok)
+    return _out(i, row_arg[i], p[i], return_scores)
+
+
+_MATCHERS = {"mnn": match_mnn, "ratio": match_ratio, "dual_softmax": match_dual_softmax}
+
+
+def match(
+    f0: Features | np.ndarray,
+    f1: Features | np.ndarray,
+    method: str = "mnn",
+    **options: Any,
+) -> Any:
+    """(M, 2) int64 index pairs matching f0's rows to f1's; see the module docstring.
+
+    Options by method: mnn (max_distance), ratio (ratio=0.8, mutual=False, max_distance),
+    dual_softmax (temperature=0.1, threshold=0.9); all take return_scores=False (then a
+    tuple (matches, scores)) and block_elements (memory bound, elements per block).
+    """
+    key = method.lower().replace("-", "_")
+    if key not in _MATCHERS:
+        raise ValueError(f"unknown matching method {method!r}; choose from {', '.join(METHODS)}")
+    return _MATCHERS[key](f0, f1, **options)
+
+
+# ----------------------------------------------------------------------------- GMS
+
+
+def gms_filter(
+    f0: Features,
+    f1: Features,
+    matches: np.ndarray,
+    with_rotation: bool = False,
+    with_scale: bool = False,
+    threshold_factor: float = 6.0,
+) -> np.ndarray:
+    """Keep the matches that GMS (grid-based motion statistics, OpenCV contrib
+    ``cv2.xfeatures2d.matchGMS``) finds consistent with their neighbours' motion.
+
+    Uses the keypoints and image sizes (``Features.image_size``) of f0 and f1. GMS needs
+    many matches (thousands) to be meaningful; ``with_rotation`` / ``with_scale`` enable its
+    rotation / scale grid hypotheses. Returns the kept rows of ``matches`` in their order.
+    """
+    import cv2
+
+    matches = np.asarray(matches, np.int64).reshape(-1, 2)
+    if len(matches) == 0:
+        return matches
+    kp0 = [cv2.KeyPoint(float(x), float(y), 1.0) for x, y in f0.keypoints]
+    kp1 = [cv2.KeyPoint(float(x), float(y), 1.0) for x, y in f1.keypoints]
+    dm = [cv2.DMatch(int(i), int(j), 0.0) for i, j in matches]
+    kept = cv2.xfeatures2d.matchGMS(
+        tuple(int(v) for v in f0.image_size),
+        tuple(int(v) for v in f1.image_size),
+        kp0,
+        kp1,
+        dm,
+        withRotation=bool(with_rotation),
+        withScale=bool(with_scale),
+        thresholdFactor=float(threshold_factor),
+    )
+    pairs = {(m.queryIdx, m.trainIdx) for m in kept}
+    keep = np.array([(int(i), int(j)) in pairs for i, j in matches], bool)
+    return matches[keep]

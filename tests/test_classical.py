@@ -1,0 +1,179 @@
+"""Classical extractors (OpenCV SIFT, ORB, AKAZE) under the shared Features interface."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ride_vo.errors import InputError
+from ride_vo.features import load_extractor
+from ride_vo.matching import match
+
+CLASSICAL = ("sift", "orb", "akaze")
+DIMS = {"sift": (128, np.float32), "orb": (32, np.uint8), "akaze": (61, np.uint8)}
+
+
+def blob_image(w: int = 160, h: int = 128, n: int = 80, seed: int = 0) -> np.ndarray:
+    """Random Gaussian blobs, bright and dark, of 1.5-6 px sigma on a grey background."""
+    rng = np.random.default_rng(seed)
+    img = np.full((h, w), 90.0, np.float32)
+    yy, xx = np.mgrid[0:h, 0:w]
+    for _ in range(n):
+        x, y = rng.uniform(0, w), rng.uniform(0, h)
+        s, a = rng.uniform(1.5, 6.0), rng.uniform(-120, 120)
+        img += a * np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * s * s))
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def rot90_ccw(points: np.ndarray, width: int) -> np.ndarray:
+    """Pixel (x, y) of an image of this width -> its pixel in np.rot90(image) (90 deg
+    counter-clockwise as displayed): (y, width - 1 - x)."""
+    return np.stack([points[:, 1], width - 1 - points[:, 0]], axis=1)
+
+
+@pytest.mark.parametrize("name", CLASSICAL)
+def test_structure_and_dtypes(name: str) -> None:
+    img = blob_image()
+    f = load_extractor(name)(img)
+    dim, dtype = DIMS[name]
+    n = len(f)
+    assert n >= 10
+    assert f.keypoints.shape == (n, 2) and f.keypoints.dtype == np.float32
+    assert f.scores.shape == (n,) and f.scores.dtype == np.float32
+    assert f.descriptors.shape == (n, dim) and f.descriptors.dtype == dtype
+    assert f.orientations.shape == (n,) and f.orientations.dtype == np.float32
+    assert f.image_size == (160, 128)
+    assert f.is_binary == (dtype == np.uint8)
+    assert np.all(f.keypoints >= 0) and np.all(f.keypoints[:, 0] <= 159)
+    assert np.all(f.keypoints[:, 1] <= 127)
+    ori = f.orientations
+    assert np.all((ori >= 0) & (ori < 360))
+    if name == "sift":
+        np.testing.assert_allclose(np.linalg.norm(f.descriptors, axis=1), 1.0, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", CLASSICAL)
+def test_bgr_equals_gray(name: str) -> None:
+    img = blob_image()
+    bgr = np.repeat(img[:, :, None], 3, axis=2)
+    a, b = load_extractor(name)(img), load_extractor(name)(bgr)
+    np.testing.assert_array_equal(a.keypoints, b.keypoints)
+    np.testing.assert_array_equal(a.descriptors, b.descriptors)
+
+
+@pytest.mark.parametrize(
+    ("name", "min_matches", "min_correct"),
+    # measured on this fixture (2-core CPU): sift 39/39 and 40/40, orb 16/16, akaze 11/11
+    [("sift", 25, 0.9), ("orb", 10, 0.9), ("akaze", 8, 0.9)],
+)
+@pytest.mark.parametrize("method", ["mnn", "ratio"])
+def test_rotation_90_matches_are_correct(
+    name: str, method: str, min_matches: int, min_correct: float
+) -> None:
+    img = blob_image()
+    rot = np.ascontiguousarray(np.rot90(img))
+    ex = load_extractor(name)
+    f0, f1 = ex(img), ex(rot)
+    assert f1.image_size == (128, 160)
+    m = match(f0, f1, method)
+    assert len(m) >= min_matches
+    pred = rot90_ccw(f0.keypoints[m[:, 0]], img.shape[1])
+    err = np.linalg.norm(pred - f1.keypoints[m[:, 1]], axis=1)
+    correct = err < 3.0
+    assert correct.mean() >= min_correct
+    # OpenCV's angle is clockwise as displayed: a counter-clockwise turn by 90 deg
+    # lowers it by 90 deg (mod 360)
+    d = (f1.orientations[m[correct, 1]] - f0.orientations[m[correct, 0]] + 90.0) % 360.0
+    d = np.minimum(d, 360.0 - d)
+    assert np.median(d) < 5.0
+
+
+def test_input_size_returns_given_image_pixels() -> None:
+    """A single Gaussian blob at a known sub-pixel position, found by SIFT after a 2x
+    down-scale, is reported at its position in the given image."""
+    h, w, cx, cy = 300, 400, 211.0, 137.0
+    yy, xx = np.mgrid[0:h, 0:w]
+    img = 40 + 180 * np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * 8.0**2))
+    img = img.astype(np.uint8)
+    for size in (None, 200):
+        f = load_extractor("sift", input_size=size)(img)
+        assert f.image_size == (w, h)
+        assert len(f) >= 1
+        best = f.keypoints[np.argmax(f.scores)]
+        assert np.hypot(best[0] - cx, best[1] - cy) < 0.5, (size, best)
+
+
+@pytest.mark.parametrize("name", CLASSICAL)
+def test_input_size_upscaled_image(name: str) -> None:
+    """Extracting a 2x-upscaled image at input_size = the original size finds the
+    original keypoints at 2x their coordinates (pixel centres: x' = 2x + 0.5)."""
+    import cv2
+
+    img = blob_image()
+    big = cv2.resize(img, (320, 256), interpolation=cv2.INTER_LINEAR)
+    f_small = load_extractor(name)(img)
+    f_big = load_extractor(name, input_size=160)(big)
+    assert f_big.image_size == (320, 256)
+    expect = 2.0 * f_small.keypoints + 0.5
+    d = np.linalg.norm(expect[:, None, :] - f_big.keypoints[None, :, :], axis=2).min(1)
+    assert np.median(d) < 1.0
+    assert f_big.keypoints[:, 0].max() > 200  # really in the big image's pixels
+
+
+@pytest.mark.parametrize("name", CLASSICAL)
+@pytest.mark.parametrize("shape", [(128, 160), (128, 160, 3), (0, 0), (1, 1)])
+def test_empty_images(name: str, shape: tuple[int, ...]) -> None:
+    img = np.zeros(shape, np.uint8)
+    f = load_extractor(name)(img)
+    dim, dtype = DIMS[name]
+    assert len(f) == 0
+    assert f.descriptors.shape == (0, dim) and f.descriptors.dtype == dtype
+    assert f.keypoints.shape == (0, 2)
+    assert f.image_size == (shape[1], shape[0])
+    assert match(f, f).shape == (0, 2)
+
+
+def test_max_keypoints_keeps_strongest() -> None:
+    img = blob_image(n=150)
+    full = load_extractor("sift", max_keypoints=None)(img)
+    top = load_extractor("sift", max_keypoints=10)(img)
+    assert len(full) > 10 and len(top) == 10
+    assert np.isclose(top.scores.min(), np.sort(full.scores)[-10])
+
+
+def test_border_threshold_and_nms() -> None:
+    img = blob_image(n=150)
+    f = load_extractor("sift", border_margin=20)(img)
+    x, y = f.keypoints[:, 0], f.keypoints[:, 1]
+    assert np.all((x >= 20) & (y >= 20) & (x <= 139) & (y <= 107))
+    f = load_extractor("sift", nms_radius=10)(img)
+    d = np.linalg.norm(f.keypoints[:, None] - f.keypoints[None], axis=2)
+    assert d[~np.eye(len(f), dtype=bool)].min() > 10
+    full = load_extractor("sift")(img)
+    t = float(np.median(full.scores))
+    f = load_extractor("sift", score_threshold=t)(img)
+    assert np.all(f.scores >= t) and 0 < len(f) < len(full)
+
+
+def test_rootsift_unit_norm() -> None:
+    f = load_extractor("sift", rootsift=True)(blob_image())
+    np.testing.assert_allclose(np.linalg.norm(f.descriptors, axis=1), 1.0, atol=1e-5)
+    assert np.all(f.descriptors >= 0)
+
+
+def test_threads_option_restores_opencv_setting() -> None:
+    import cv2
+
+    before = cv2.getNumThreads()
+    f = load_extractor("orb", threads=1)(blob_image())
+    assert len(f) > 0 and cv2.getNumThreads() == before
+
+
+def test_bad_inputs() -> None:
+    ex = load_extractor("sift")
+    with pytest.raises(InputError, match="uint8"):
+        ex(np.zeros((10, 10), np.float32))
+    with pytest.raises(InputError, match="shape"):
+        ex(np.zeros((10, 10, 2), np.uint8))
+    with pytest.raises(InputError):
+        load_extractor("orb", no_such_option=3)

@@ -1,0 +1,238 @@
+"""Matchers with known answers: MNN, ratio test, dual-softmax, blockwise == dense, GMS."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ride_vo.features.base import Features
+from ride_vo.matching import gms_filter, match
+
+
+def unit(x: np.ndarray) -> np.ndarray:
+    return (x / np.linalg.norm(x, axis=1, keepdims=True)).astype(np.float32)
+
+
+def random_float(n: int, d: int = 64, seed: int = 0) -> np.ndarray:
+    return unit(np.random.default_rng(seed).standard_normal((n, d)))
+
+
+def random_binary(n: int, nbytes: int = 32, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 256, (n, nbytes), dtype=np.uint8)
+
+
+def hamming_dense(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    x = np.unpackbits(a, axis=1)[:, None, :] != np.unpackbits(b, axis=1)[None, :, :]
+    return x.sum(2)
+
+
+def as_features(desc: np.ndarray, kp: np.ndarray | None = None, size=(640, 480)) -> Features:
+    n = len(desc)
+    if kp is None:
+        kp = np.zeros((n, 2), np.float32)
+    return Features(
+        kp.astype(np.float32), np.ones(n, np.float32), desc, np.full(n, np.nan, np.float32), size
+    )
+
+
+@pytest.mark.parametrize("method", ["mnn", "ratio", "dual_softmax"])
+@pytest.mark.parametrize("kind", ["float", "binary"])
+def test_permutation_is_recovered(method: str, kind: str) -> None:
+    n = 300
+    d0 = random_float(n) if kind == "float" else random_binary(n)
+    perm = np.random.default_rng(1).permutation(n)
+    d1 = d0[perm]  # d1[k] = d0[perm[k]]  ->  d0[i] matches d1[argsort(perm)[i]]
+    m = match(d0, d1, method)
+    assert m.dtype == np.int64 and m.shape == (n, 2)
+    np.testing.assert_array_equal(m[:, 0], np.arange(n))
+    np.testing.assert_array_equal(m[:, 1], np.argsort(perm))
+    # same through Features
+    np.testing.assert_array_equal(match(as_features(d0), as_features(d1), method), m)
+
+
+def test_noisy_permutation_float_with_distractors() -> None:
+    rng = np.random.default_rng(2)
+    n = 200
+    d0 = random_float(n, seed=3)
+    perm = rng.permutation(n)
+    d1 = unit(d0[perm] + 0.05 * rng.standard_normal(d0.shape))
+    d1 = np.concatenate([d1, random_float(100, seed=4)])  # unmatched extras in image 1
+    for method, opts in (("mnn", {}), ("ratio", {}), ("dual_softmax", {"threshold": 0.5})):
+        m = match(d0, d1, method, **opts)
+        assert len(m) == n, method
+        np.testing.assert_array_equal(m[:, 1], np.argsort(perm))
+    # at the paper's threshold 0.9 dual-softmax keeps fewer, all of them right
+    m = match(d0, d1, "dual_softmax")
+    assert 0 < len(m) < n
+    np.testing.assert_array_equal(m[:, 1], np.argsort(perm)[m[:, 0]])
+
+
+def test_mnn_rejects_non_mutual() -> None:
+    # rows 0 and 1 both prefer column 0, which prefers row 0: row 1 gets nothing
+    d0 = unit(np.array([[1.0, 0.0, 0.0], [0.9, 0.1, 0.0], [0.0, 0.0, 1.0]]))
+    d1 = unit(np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 1.0]]))
+    m, dist = match(d0, d1, "mnn", return_scores=True)
+    np.testing.assert_array_equal(m, [[0, 0], [2, 1]])
+    np.testing.assert_allclose(dist, [0.0, np.sqrt(2 - 2 / np.sqrt(2))], atol=1e-6)
+    m = match(d0, d1, "mnn", max_distance=0.1)
+    np.testing.assert_array_equal(m, [[0, 0]])
+
+
+def test_ratio_rejects_ambiguous_rows() -> None:
+    base = random_float(50, seed=5)
+    d1 = base.copy()
+    d0 = base.copy()
+    # row 7 of d0 sits exactly half-way between d1[7] and d1[8]: ratio 1, rejected
+    d0[7] = unit((base[7] + base[8])[None])[0]
+    m, r = match(d0, d1, "ratio", return_scores=True)
+    assert 7 not in m[:, 0]
+    assert len(m) == 49
+    np.testing.assert_array_equal(m[:, 0], m[:, 1])
+    np.testing.assert_allclose(r, 0.0, atol=1e-3)
+    # a row whose two nearest distances have ratio 0.75 passes at 0.8 and fails at 0.7
+    e = np.eye(4, dtype=np.float32)
+    q = unit(np.array([[1.0, 0.0, 0.0, 0.0]]))
+    c = np.stack([e[0] * 0.6 + e[1] * 0.8, e[0] * 0.28 + e[2] * 0.96])  # cos 0.6 and 0.28
+    d_1, d_2 = np.sqrt(2 - 2 * 0.6), np.sqrt(2 - 2 * 0.28)  # 0.894 and 1.2
+    assert abs(d_1 / d_2 - 0.745) < 1e-3
+    assert len(match(q, c, "ratio", ratio=0.8)) == 1
+    assert len(match(q, c, "ratio", ratio=0.7)) == 0
+
+
+def test_ratio_binary_uses_hamming() -> None:
+    a = np.zeros((1, 4), np.uint8)
+    b = np.zeros((3, 4), np.uint8)
+    b[0, 0] = 0b00000111  # 3 bits away
+    b[1, 0] = 0b11111000  # 5 bits away
+    b[2] = 255  # 32 bits away
+    m, r = match(a, b, "ratio", ratio=0.8, return_scores=True)
+    np.testing.assert_array_equal(m, [[0, 0]])
+    np.testing.assert_allclose(r, [3 / 5])
+    assert len(match(a, b, "ratio", ratio=0.6)) == 0
+    m, dist = match(a, b, "mnn", return_scores=True)
+    np.testing.assert_array_equal(m, [[0, 0]])
+    np.testing.assert_array_equal(dist, [3])
+
+
+def test_ratio_single_candidate_and_mutual() -> None:
+    d0 = random_float(5, seed=6)
+    m = match(d0, d0[2:3], "ratio")  # one candidate: d2 = inf, every row passes
+    np.testing.assert_array_equal(m, np.stack([np.arange(5), np.zeros(5, int)], 1))
+    m = match(d0, d0[2:3], "ratio", mutual=True)
+    np.testing.assert_array_equal(m, [[2, 0]])
+
+
+def test_dual_softmax_threshold() -> None:
+    # two 2-d unit rows at angle a: S = [[1, c], [c, 1]], P_00 = (1 / (1 + e^{(c-1)/t}))^2
+    for c in (0.9, 0.5):
+        d = np.array([[1.0, 0.0], [c, np.sqrt(1 - c * c)]], np.float32)
+        p = (1.0 / (1.0 + np.exp((c - 1.0) / 0.1))) ** 2
+        m, s = match(d, d, "dual_softmax", return_scores=True)
+        if p > 0.9:
+            np.testing.assert_array_equal(m, [[0, 0], [1, 1]])
+            np.testing.assert_allclose(s, [p, p], rtol=1e-5)
+        else:
+            assert len(m) == 0
+        m, s = match(d, d, "dual_softmax", threshold=0.0, return_scores=True)
+        np.testing.assert_allclose(s, [p, p], rtol=1e-5)
+    # c = 0.9: P = 0.071 (rejected at 0.9), c = 0.5: P = 0.987 (kept)
+    d = np.array([[1.0, 0.0], [0.5, np.sqrt(0.75)]], np.float32)
+    assert len(match(d, d, "dual_softmax")) == 2
+    assert len(match(d, d, "dual_softmax", temperature=1.0)) == 0
+
+
+def dense_dual_softmax(d0: np.ndarray, d1: np.ndarray, t: float, thr: float) -> np.ndarray:
+    s = unit(d0) @ unit(d1).T / t
+    a = np.exp(s - s.max(1, keepdims=True))
+    b = np.exp(s - s.max(0, keepdims=True))
+    p = a / a.sum(1, keepdims=True) * (b / b.sum(0, keepdims=True))
+    j = p.argmax(1)
+    i = np.flatnonzero((p.argmax(0)[j] == np.arange(len(d0))) & (p[np.arange(len(d0)), j] > thr))
+    return np.stack([i, j[i]], 1)
+
+
+@pytest.mark.parametrize("kind", ["float", "binary"])
+def test_blockwise_equals_dense(kind: str) -> None:
+    rng = np.random.default_rng(7)
+    n0, n1 = 700, 500
+    if kind == "float":
+        d0 = random_float(n0, 32, seed=8)
+        src = d0[rng.choice(n0, n1, replace=False)]
+        d1 = unit(src + 0.12 * rng.standard_normal(src.shape))
+        sim = d0 @ d1.T
+    else:
+        d0 = random_binary(n0, 8, seed=8)
+        d1 = d0[rng.choice(n0, n1, replace=False)].copy()
+        flip = rng.integers(0, 256, d1.shape, dtype=np.uint8) & rng.integers(
+            0, 256, d1.shape, dtype=np.uint8
+        )
+        d1 ^= flip & np.uint8(0b00100101)
+        sim = -hamming_dense(d0, d1).astype(np.float64)
+    # dense references
+    j = sim.argmax(1)
+    i = np.flatnonzero(sim.argmax(0)[j] == np.arange(n0))
+    mnn_ref = np.stack([i, j[i]], 1)
+    top = np.sort(sim, axis=1)
+    if kind == "float":
+        dist = np.sqrt(np.maximum(2 - 2 * top, 0))
+        d_1, d_2 = dist[:, -1], dist[:, -2]
+    else:
+        d_1, d_2 = -top[:, -1], -top[:, -2]
+    ok = np.flatnonzero(d_1 < 0.8 * d_2)
+    ratio_ref = np.stack([ok, sim.argmax(1)[ok]], 1)
+    for block in (None, 1, 37, 5000, 10**9):
+        m = match(d0, d1, "mnn", block_elements=block)
+        np.testing.assert_array_equal(m, mnn_ref)
+        m = match(d0, d1, "ratio", block_elements=block)
+        np.testing.assert_array_equal(m, ratio_ref)
+    assert len(mnn_ref) > 50 and len(ratio_ref) > 20  # not vacuous
+    if kind == "float":
+        ref = dense_dual_softmax(d0, d1, 0.1, 0.5)
+        assert len(ref) > 50
+        for block in (None, 1, 37000, 10**9):
+            m = match(d0, d1, "dual_softmax", threshold=0.5, block_elements=block)
+            np.testing.assert_array_equal(m, ref)
+
+
+def test_hamming_exact_against_popcount() -> None:
+    a, b = random_binary(40, 61, seed=9), random_binary(30, 61, seed=10)
+    h = hamming_dense(a, b)
+    m, dist = match(a, b, "mnn", return_scores=True)
+    np.testing.assert_array_equal(dist, h[m[:, 0], m[:, 1]])
+    np.testing.assert_array_equal(m[:, 1], h.argmin(1)[m[:, 0]])
+
+
+def test_empty_and_mismatched_inputs() -> None:
+    a = random_float(5)
+    for method in ("mnn", "ratio", "dual_softmax"):
+        assert match(a, a[:0], method).shape == (0, 2)
+        assert match(a[:0], a, method).shape == (0, 2)
+        m, s = match(a[:0], a, method, return_scores=True)
+        assert m.shape == (0, 2) and s.shape == (0,)
+    with pytest.raises(ValueError, match="sizes"):
+        match(a, random_float(5, d=32))
+    with pytest.raises(ValueError, match="uint8"):
+        match(a, random_binary(5, 64))
+    with pytest.raises(ValueError, match="method"):
+        match(a, a, "nope")
+
+
+def test_gms_keeps_consistent_motion_drops_outliers() -> None:
+    rng = np.random.default_rng(11)
+    w, h = 640, 480
+    n_in, n_out = 3000, 600
+    kp0 = rng.uniform([0, 0], [w - 1, h - 1], (n_in + n_out, 2))
+    kp1 = kp0 + np.array([12.0, -7.0])  # one consistent translation ...
+    kp1[n_in:] = rng.uniform([0, 0], [w - 1, h - 1], (n_out, 2))  # ... and random outliers
+    kp1 = np.clip(kp1, 0, [w - 1, h - 1])
+    desc = np.zeros((n_in + n_out, 1), np.float32)
+    f0, f1 = as_features(desc, kp0, (w, h)), as_features(desc, kp1, (w, h))
+    matches = np.stack([np.arange(n_in + n_out)] * 2, 1)
+    kept = gms_filter(f0, f1, matches)
+    is_in = kept[:, 0] < n_in
+    recall = is_in.sum() / n_in
+    precision = is_in.mean()
+    # measured: see the report (2-core CPU)
+    assert recall > 0.8, recall
+    assert precision > 0.97, precision
+    assert gms_filter(f0, f1, matches[:0]).shape == (0, 2)
