@@ -7,10 +7,17 @@ along the optical axis (z-depth).
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:  # pragma: no cover
+    from ride_vo.datasets.rectify import Rectification
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -42,15 +49,26 @@ class StereoCalibration:
 
 @dataclass
 class Frame:
-    """One time step of a sequence, as the file gives it (unrectified)."""
+    """One time step of a sequence, as the file gives it (unrectified).
+
+    A frame whose image could not be read (missing, unreadable, truncated, wrong size) is
+    still returned by ``seq[i]`` with ``left = None`` (and ``right = None``) and the reason
+    in ``meta["error"]``; ``frame.ok`` is False. The reader records it in ``seq.skipped``
+    and logs a warning; iterating over a sequence skips such frames.
+    """
 
     index: int
     timestamp: float  # seconds
-    left: np.ndarray  # uint8, HxW (gray) or HxWx3 (BGR)
+    left: np.ndarray | None  # uint8, HxW (gray) or HxWx3 (BGR); None for a bad frame
     right: np.ndarray | None = None
     depth_mm: np.ndarray | None = None  # HxW float32, left camera z-depth, NaN/0 = unknown
     T_wc: np.ndarray | None = None  # 4x4 ground-truth pose, mm
     meta: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        """True when the images were read (no ``meta["error"]``)."""
+        return self.left is not None and "error" not in self.meta
 
 
 class Sequence:
@@ -59,6 +77,11 @@ class Sequence:
     Subclasses set ``self.name``, ``self.path``, ``self.calibration`` and implement
     ``__len__`` and ``_load(i) -> Frame``. ``skipped`` records frames that could not be
     read (index -> reason); iteration skips them with a warning rather than failing.
+
+    ``seq[i]`` always returns a Frame (a bad one has ``left is None`` and
+    ``meta["error"]``); ``for f in seq`` yields only good frames. ``seq.rectification``
+    is computed once (lazily) from ``seq.calibration``. ``ground_truth()`` returns
+    ``(timestamps (N,) s, T_wc (N,4,4) mm)`` for the frames that have a pose, or None.
     """
 
     name: str
@@ -81,8 +104,32 @@ class Sequence:
 
     def __iter__(self) -> Iterator[Frame]:
         for i in range(len(self)):
-            yield self[i]
+            frame = self[i]
+            if frame.ok:
+                yield frame
 
     @property
     def has_ground_truth(self) -> bool:
         return False
+
+    def ground_truth(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(timestamps (N,) s, T_wc (N,4,4) mm)`` of the frames with a pose, or None."""
+        return None
+
+    @property
+    def rectification(self) -> Rectification:
+        """The sequence's :class:`~ride_vo.datasets.rectify.Rectification`, computed once."""
+        rect = getattr(self, "_rectification", None)
+        if rect is None:
+            from ride_vo.datasets.rectify import Rectification
+
+            rect = Rectification(self.calibration)
+            self._rectification = rect
+        return rect
+
+    def _bad_frame(self, i: int, timestamp: float, reason: str) -> Frame:
+        """Record frame ``i`` as skipped (warning once) and return its error Frame."""
+        if i not in self.skipped:
+            self.skipped[i] = reason
+            log.warning("%s: frame %d skipped: %s", getattr(self, "name", "sequence"), i, reason)
+        return Frame(index=i, timestamp=timestamp, left=None, meta={"error": reason})

@@ -1,0 +1,293 @@
+"""Stereo-folder sequences: ``left/`` + ``right/`` image files and a calibration file.
+
+Layout (``ROOT/``)::
+
+    left/*.png|jpg|...      left images, natural sort order (frame_2 before frame_10)
+    right/*.png|jpg|...     right images, same count, paired by order
+    endoscope_calibration.yaml | calibration.yaml | calibration.json   (first found)
+    times.txt               optional: one timestamp (s) per frame, '#' comments ignored
+    groundtruth.txt         optional: TUM, metres, LEFT camera-to-world (quaternion xyzw)
+    depth/<left stem>.tiff  optional: float32 z-depth (mm) of the raw left camera
+    depth/<left stem>.png   optional: 16-bit z-depth; mm = value * scale, with scale (mm
+                            per unit) read from depth/scale.txt, default 0.01 mm/unit;
+                            0 = unknown
+    depth/<left stem>.npy   optional: float z-depth (mm)
+
+Calibration keys and layouts: :mod:`ride_vo.datasets.calibration` (``calibration=``
+overrides the file). Its image size (or, without one, the principal-point check) must
+agree with the first readable left image.
+
+Timestamps (s): ``times.txt`` if present; else, when the ground-truth file's header states
+``timestamp = (frame_index-K)*S s`` and no ``fps`` is given, ``(frame_number - K) * S`` so
+that frame and ground-truth clocks agree; else ``index / fps`` (``fps`` default 25).
+
+Ground truth: ``groundtruth.txt`` or the ``ground_truth=`` file (unit and association
+rules: :mod:`ride_vo.datasets.ground_truth`), e.g. ``scared_d9_640``'s
+``pseudo_gt_frames_001-100_tum_mm.txt`` (mm, frames 1-100 by frame number).
+``ground_truth()`` returns the frame timestamps and ``T_wc`` (mm) of the frames that have
+a pose.
+
+Depth in a Frame is float32 mm with NaN for unknown. Bad frames: an unreadable or
+truncated image, or one whose size differs from the calibration, gives a Frame with
+``left = right = None`` and ``meta["error"]`` (see :class:`~ride_vo.datasets.base.Frame`);
+it is recorded in ``seq.skipped`` and warned about, not fatal. Unequal left/right counts,
+no readable image at all, or no/invalid calibration are ``InputError``.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from ride_vo.datasets.base import Frame, Sequence, StereoCalibration
+from ride_vo.datasets.calibration import check_image_size, find_calibration, read_calibration
+from ride_vo.datasets.ground_truth import (
+    associate_by_frame_number,
+    associate_by_timestamp,
+    read_ground_truth,
+)
+from ride_vo.datasets.images import frame_number, image_size_of, list_images, read_image
+from ride_vo.errors import InputError
+
+log = logging.getLogger(__name__)
+
+DEFAULT_FPS = 25.0
+DEFAULT_PNG_DEPTH_SCALE_MM = 0.01
+
+
+def is_stereo_folder(path: Path) -> bool:
+    return path.is_dir() and (path / "left").is_dir() and (path / "right").is_dir()
+
+
+def read_times(path: Path, n: int) -> np.ndarray:
+    """``times.txt``: one float (s) per line for each of ``n`` frames."""
+    vals = []
+    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        try:
+            vals.append(float(line.split()[0]))
+        except ValueError:
+            raise InputError(f"{path}:{lineno}: not a timestamp: {line!r}") from None
+    if len(vals) != n:
+        raise InputError(f"{path}: {len(vals)} timestamps for {n} frames")
+    t = np.array(vals, np.float64)
+    if n > 1 and np.any(np.diff(t) <= 0):
+        raise InputError(f"{path}: timestamps are not strictly increasing")
+    return t
+
+
+def first_readable(files: list[Path]) -> tuple[int, np.ndarray]:
+    """Index and image of the first readable file (InputError if none)."""
+    reasons = []
+    for k, f in enumerate(files):
+        img, reason = read_image(f)
+        if img is not None:
+            return k, img
+        reasons.append(reason)
+    raise InputError(f"no readable image: {reasons[0] if reasons else 'no files'}")
+
+
+class StereoFolderSequence(Sequence):
+    """A stereo folder (module docstring). ``seq[i]`` gives raw, unrectified images."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        calibration: str | Path | None = None,
+        ground_truth: str | Path | None = None,
+        fps: float | None = None,
+    ) -> None:
+        super().__init__()
+        self.path = str(path)
+        root = Path(path)
+        self.root = root
+        self.name = root.resolve().name
+        if not is_stereo_folder(root):
+            raise InputError(f"{root}: not a stereo folder (needs left/ and right/)")
+        self.left_files = list_images(root / "left")
+        self.right_files = list_images(root / "right")
+        if not self.left_files:
+            raise InputError(f"{root / 'left'}: no image files")
+        if len(self.left_files) != len(self.right_files):
+            raise InputError(
+                f"{root}: left/ has {len(self.left_files)} images but right/ has "
+                f"{len(self.right_files)}"
+            )
+        n = len(self.left_files)
+        # calibration, checked against the first readable left image
+        calib_path = Path(calibration) if calibration is not None else find_calibration(root)
+        if calib_path is None:
+            raise InputError(
+                f"{root}: no calibration file (expected endoscope_calibration.yaml, "
+                "calibration.yaml or calibration.json)"
+            )
+        try:
+            _, img0 = first_readable(self.left_files)
+        except InputError as exc:
+            raise InputError(f"{root / 'left'}: {exc}") from None
+        size = image_size_of(img0)
+        calib = read_calibration(calib_path)
+        if not calib.is_stereo:
+            raise InputError(
+                f"calibration {calib_path}: no right camera (M2, R, T) for a stereo folder"
+            )
+        self.calibration: StereoCalibration = check_image_size(
+            calib, size, root / "left", calib_path
+        )
+        self.calibration_path = calib_path
+        self.frame_numbers = self._frame_numbers()
+        # ground truth and timestamps
+        gt_path = Path(ground_truth) if ground_truth is not None else root / "groundtruth.txt"
+        if ground_truth is not None and not gt_path.is_file():
+            raise InputError(f"ground truth {gt_path}: file not found")
+        self.gt = read_ground_truth(gt_path) if gt_path.is_file() else None
+        times_path = root / "times.txt"
+        if times_path.is_file():
+            self.timestamps = read_times(times_path, n)
+            self.timestamp_source = str(times_path)
+        elif fps is None and self.gt is not None and self.gt.has_frame_rule:
+            k, s = self.gt.frame_offset, self.gt.frame_step_s
+            self.timestamps = (np.array(self.frame_numbers, np.float64) - k) * s
+            self.timestamp_source = f"{gt_path} header: (frame_number-{k})*{s} s"
+        else:
+            f = DEFAULT_FPS if fps is None else float(fps)
+            if not f > 0:
+                raise InputError(f"fps must be positive, got {fps}")
+            self.timestamps = np.arange(n, dtype=np.float64) / f
+            self.timestamp_source = f"index / {f:g} fps"
+        self.poses: dict[int, np.ndarray] = {}
+        if self.gt is not None:
+            if self.gt.has_frame_rule:
+                self.poses = associate_by_frame_number(self.gt, self.frame_numbers)
+            else:
+                self.poses = associate_by_timestamp(self.gt, self.timestamps)
+            log.info(
+                "%s: ground truth %s for %d of %d frames", self.name, gt_path, len(self.poses), n
+            )
+        self.depth_dir = root / "depth"
+        self._png_depth_scale: float | None = None
+
+    def _frame_numbers(self) -> list[int]:
+        nums = [frame_number(f) for f in self.left_files]
+        if all(v is not None for v in nums) and len(set(nums)) == len(nums):
+            return [int(v) for v in nums]  # type: ignore[arg-type]
+        return list(range(len(self.left_files)))
+
+    def __len__(self) -> int:
+        return len(self.left_files)
+
+    @property
+    def has_ground_truth(self) -> bool:
+        return bool(self.poses)
+
+    def ground_truth(self) -> tuple[np.ndarray, np.ndarray] | None:
+        if not self.poses:
+            return None
+        idx = sorted(self.poses)
+        return self.timestamps[idx].copy(), np.stack([self.poses[i] for i in idx])
+
+    def _depth(self, i: int) -> np.ndarray | None:
+        if not self.depth_dir.is_dir():
+            return None
+        stem = self.left_files[i].stem
+        for ext in (".tiff", ".tif", ".npy", ".png"):
+            p = self.depth_dir / f"{stem}{ext}"
+            if p.is_file():
+                return read_depth_file(p, self._png_scale() if ext == ".png" else 1.0)
+        return None
+
+    def _png_scale(self) -> float:
+        if self._png_depth_scale is None:
+            sp = self.depth_dir / "scale.txt"
+            if sp.is_file():
+                try:
+                    self._png_depth_scale = float(sp.read_text().split("#")[0].split()[0])
+                except (ValueError, IndexError):
+                    raise InputError(f"{sp}: not a number (mm per PNG unit)") from None
+            else:
+                self._png_depth_scale = DEFAULT_PNG_DEPTH_SCALE_MM
+        return self._png_depth_scale
+
+    def _load(self, i: int) -> Frame:
+        t = float(self.timestamps[i])
+        left, why = read_image(self.left_files[i])
+        if left is None:
+            return self._bad_frame(i, t, why or "unreadable")
+        right, why = read_image(self.right_files[i])
+        if right is None:
+            return self._bad_frame(i, t, why or "unreadable")
+        size = tuple(self.calibration.image_size)
+        for img, f in ((left, self.left_files[i]), (right, self.right_files[i])):
+            if image_size_of(img) != size:
+                w, h = image_size_of(img)
+                return self._bad_frame(
+                    i, t, f"{f}: image is {w}x{h}, calibration {size[0]}x{size[1]}"
+                )
+        try:
+            depth = self._depth(i)
+        except InputError as exc:
+            log.warning("%s: frame %d: depth ignored: %s", self.name, i, exc)
+            depth = None
+        if depth is not None and image_size_of(depth) != size:
+            log.warning(
+                "%s: frame %d: depth map size differs from the images; ignored", self.name, i
+            )
+            depth = None
+        pose = self.poses.get(i)
+        return Frame(
+            index=i,
+            timestamp=t,
+            left=left,
+            right=right,
+            depth_mm=depth,
+            T_wc=None if pose is None else pose.copy(),
+            meta={"left_path": str(self.left_files[i]), "frame_number": self.frame_numbers[i]},
+        )
+
+
+def read_depth_file(path: Path, png_scale_mm: float = DEFAULT_PNG_DEPTH_SCALE_MM) -> np.ndarray:
+    """A z-depth file -> float32 HxW mm, NaN unknown. ``.tif[f]`` (1 channel, or 3-channel
+    XYZ: Z is used) and ``.npy`` are mm; 16-bit ``.png`` is ``value * png_scale_mm``."""
+    suffix = path.suffix.lower()
+    try:
+        if suffix in (".tif", ".tiff"):
+            import tifffile
+
+            d = np.asarray(tifffile.imread(str(path)))
+        elif suffix == ".npy":
+            d = np.load(path, allow_pickle=False)
+        elif suffix == ".png":
+            import cv2
+
+            d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+            if d is None:
+                raise InputError(f"{path}: not a decodable PNG")
+            if d.dtype != np.uint16:
+                raise InputError(f"{path}: depth PNG must be 16-bit, found {d.dtype}")
+            d = d.astype(np.float32) * np.float32(png_scale_mm)
+        else:
+            raise InputError(f"{path}: unknown depth format")
+    except InputError:
+        raise
+    except Exception as exc:  # tifffile / numpy raise many types on corrupt files
+        raise InputError(f"{path}: cannot read depth ({type(exc).__name__}: {exc})") from None
+    return depth_from_array(d, path)
+
+
+def depth_from_array(d: np.ndarray, path: Path | str = "<array>") -> np.ndarray:
+    """HxW depth or HxWx3 XYZ (Z taken) -> float32 HxW mm with NaN for <= 0 / non-finite."""
+    d = np.asarray(d)
+    if d.ndim == 3 and d.shape[2] >= 3:
+        d = d[..., 2]
+    elif d.ndim == 3 and d.shape[2] == 1:
+        d = d[..., 0]
+    if d.ndim != 2:
+        raise InputError(f"{path}: depth must be HxW or HxWx3, found shape {d.shape}")
+    d = d.astype(np.float32, copy=True)
+    d[~(d > 0) | ~np.isfinite(d)] = np.nan
+    return d
