@@ -1,0 +1,127 @@
+"""Matching under large in-plane rotation (the paper's Table II and its MMA@3 figure).
+
+Targets are the source rotated about its centre by 0, 10, ..., 350 degrees at the same
+content scale: the canvas grows to hold the whole rotated image and the empty area is a
+smooth grayscale background (the source's mean gray, blended over the anti-aliased edge).
+Angles are counter-clockwise as displayed (OpenCV's ``getRotationMatrix2D`` sign).
+The returned 3x3 homography maps source pixels (x, y) (integer = pixel centre) to target
+pixels exactly.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Sequence
+
+import cv2
+import numpy as np
+
+from ride_vo.eval.metrics import DEFAULT_MMA_EPS, matching_accuracy, mean_matching_accuracy
+
+DEFAULT_ANGLES = tuple(range(0, 360, 10))
+
+
+def rotation_homography(
+    size: tuple[int, int], angle_deg: float
+) -> tuple[np.ndarray, tuple[int, int]]:
+    """Homography of a rotation about the image centre onto a canvas holding all content.
+
+    ``size`` is (width, height); returns (H 3x3 float64, (canvas width, canvas height)).
+    """
+    w, h = size
+    c = ((w - 1) / 2.0, (h - 1) / 2.0)
+    A = np.vstack([cv2.getRotationMatrix2D(c, float(angle_deg), 1.0), [0, 0, 1]])
+    # the outer pixel edges (not centres) must stay inside the canvas
+    corners = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]])
+    rc = corners @ A[:2, :2].T + A[:2, 2]
+    span = rc.max(0) - rc.min(0)
+    # round away float noise (e.g. 90 degrees: exactly h x w)
+    W = int(np.ceil(np.round(span[0], 6)))
+    Hh = int(np.ceil(np.round(span[1], 6)))
+    shift = np.array([(W - 1) / 2.0 - c[0], (Hh - 1) / 2.0 - c[1]])
+    A[:2, 2] += shift
+    return A, (W, Hh)
+
+
+def rotate_keep_scale(
+    gray: np.ndarray, angle_deg: float, background: float | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Rotate a uint8 image about its centre without cropping or rescaling content.
+
+    Returns (rotated uint8 image on the grown canvas, exact 3x3 homography source->target).
+    ``background``: gray level of the empty area (default: the image's mean).
+    """
+    if gray.ndim == 3:
+        gray = cv2.cvtColor(gray, cv2.COLOR_BGR2GRAY)
+    h, w = gray.shape
+    H, (W, Hh) = rotation_homography((w, h), angle_deg)
+    bg = float(gray.mean()) if background is None else float(background)
+    warped = cv2.warpAffine(
+        gray.astype(np.float32),
+        H[:2],
+        (W, Hh),
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
+    mask = cv2.warpAffine(
+        np.ones((h, w), np.float32),
+        H[:2],
+        (W, Hh),
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0.0,
+    )
+    out = warped * mask + bg * (1.0 - mask)
+    return np.clip(np.round(out), 0, 255).astype(np.uint8), H
+
+
+def rotation_benchmark(
+    images: Sequence[tuple[str, np.ndarray]],
+    methods: Sequence,
+    angles: Iterable[float] = DEFAULT_ANGLES,
+    eps: Iterable[float] = DEFAULT_MMA_EPS,
+    progress: Callable[[int], None] | None = None,
+) -> dict:
+    """MMA of every method over every (image, angle) pair.
+
+    ``methods``: objects with ``label``, ``extract(image) -> Features`` and
+    ``match(f0, f1) -> (M, 2)`` (see :mod:`ride_vo.eval.methods`). ``progress(n)`` is
+    called after each pair. Returns ``{label: {"mma": {eps: v}, "per_angle": {angle:
+    {eps: v}}, "mean_keypoints": .., "mean_matches": .., "pairs": [...]}}``.
+    """
+    angles = [float(a) for a in angles]
+    eps = [float(e) for e in eps]
+    out: dict = {}
+    for m in methods:
+        pairs = []
+        for name, img in images:
+            gray = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+            f0 = m.extract(gray)
+            for a in angles:
+                tgt, H = rotate_keep_scale(gray, a)
+                f1 = m.extract(tgt)
+                idx = m.match(f0, f1)
+                acc = matching_accuracy(f0.keypoints[idx[:, 0]], f1.keypoints[idx[:, 1]], H, eps)
+                pairs.append(
+                    {
+                        "image": name,
+                        "angle": a,
+                        "keypoints": [len(f0), len(f1)],
+                        "matches": int(len(idx)),
+                        "mma": acc,
+                    }
+                )
+                if progress:
+                    progress(1)
+        per_angle = {
+            a: mean_matching_accuracy([p["mma"] for p in pairs if p["angle"] == a]) for a in angles
+        }
+        out[m.label] = {
+            "mma": mean_matching_accuracy([p["mma"] for p in pairs]),
+            "per_angle": per_angle,
+            "mean_keypoints": float(np.mean([np.mean(p["keypoints"]) for p in pairs]))
+            if pairs
+            else 0.0,
+            "mean_matches": float(np.mean([p["matches"] for p in pairs])) if pairs else 0.0,
+            "pairs": pairs,
+        }
+    return out
