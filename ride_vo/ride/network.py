@@ -18,6 +18,7 @@ conv -> ReLU -> BN with bias, 64-64-128-128 channels, 128-d descriptors, border 
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import asdict, dataclass
 
 import torch
@@ -25,6 +26,9 @@ import torch.nn.functional as F
 from torch import nn
 
 GROUP_ORDER = 8
+
+# e2cnn 0.2.3 indexes with uint8 masks while building its bases (harmless, noisy)
+warnings.filterwarnings("ignore", message="indexing with dtype torch.uint8", category=UserWarning)
 
 
 @dataclass(frozen=True)

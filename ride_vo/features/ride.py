@@ -1,0 +1,294 @@
+"""RIDE (and SiLK-style) keypoints from an exported ONNX graph, with onnxruntime only.
+
+No torch here: the runtime path reads ``<model>.onnx`` and its JSON sidecar
+``<model>.json`` written by ``ride_vo.ride.export.export_onnx`` (``ride-vo export``).
+
+Pipeline of ``RideExtractor.__call__``: BGR -> gray (cv2.COLOR_BGR2GRAY), optional resize
+to ``input_size`` (cv2.INTER_AREA when shrinking, INTER_LINEAR otherwise), uint8 / 255,
+(x - mean) / std, the network (dense score map and raw descriptor fields), then in numpy:
+score threshold, border margin, optional NMS, top-k, and at the kept pixels only the
+orientation (argmax of the histogram field), the group alignment (cyclic shift of every
+field by the orientation) and the L2 normalisation.
+
+Coordinates: keypoints are (x, y) in pixels of the image passed in, integer = pixel centre
+(OpenCV). Map pixel (u, v) is network-input pixel (u + border, v + border); after a resize
+by (sx, sy) = (w_in / w_net, h_in / h_net), x = (x_net + 0.5) * sx - 0.5 (cv2.resize's
+pixel-centre alignment), the same for y.
+
+Orientations: degrees in [0, 360), orientation index * 360/G (45 for C8), counter-clockwise
+as displayed (image y axis down): a feature whose image content is rotated by +45 degrees
+counter-clockwise on screen gets an orientation 45 degrees larger. NaN for upright (SiLK)
+models.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from ride_vo.errors import InputError, NotAvailableError
+from ride_vo.features.base import Features
+
+
+def read_sidecar(model_path: str | Path) -> dict:
+    """The JSON sidecar beside an ONNX model (``x.onnx`` -> ``x.json``)."""
+    side = Path(model_path).with_suffix(".json")
+    if not side.is_file():
+        raise InputError(
+            f"model {model_path}: sidecar {side.name} is missing (re-run ride-vo export)"
+        )
+    try:
+        meta = json.loads(side.read_text())
+    except json.JSONDecodeError as exc:
+        raise InputError(f"model sidecar {side}: not JSON ({exc})") from None
+    for key in ("border", "group_order", "descriptor_dim", "outputs", "input"):
+        if key not in meta:
+            raise InputError(f"model sidecar {side}: missing key {key!r}")
+    return meta
+
+
+def net_input_size(
+    image_size: tuple[int, int], input_size: int | tuple[int, int] | None
+) -> tuple[int, int]:
+    """(w, h) fed to the network: unchanged for None, longest side = ``input_size`` for an
+    int (aspect kept, rounded), or the given (w, h)."""
+    w, h = image_size
+    if input_size is None:
+        return w, h
+    if isinstance(input_size, (int, np.integer)):
+        s = float(input_size) / max(w, h)
+        return max(1, int(round(w * s))), max(1, int(round(h * s)))
+    tw, th = input_size
+    return int(tw), int(th)
+
+
+def to_image_pixels(
+    xy_net: np.ndarray, net_size: tuple[int, int], image_size: tuple[int, int]
+) -> np.ndarray:
+    """Network-input pixel coordinates -> given-image pixels (cv2.resize centre alignment)."""
+    sx = image_size[0] / net_size[0]
+    sy = image_size[1] / net_size[1]
+    out = np.empty_like(xy_net, dtype=np.float32)
+    out[:, 0] = (xy_net[:, 0] + 0.5) * sx - 0.5
+    out[:, 1] = (xy_net[:, 1] + 0.5) * sy - 0.5
+    return out
+
+
+def select_keypoints(
+    score: np.ndarray,
+    max_keypoints: int,
+    nms_radius: int = 0,
+    margin: int = 0,
+    threshold: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sparse selection on a score map [H, W] (map pixels).
+
+    margin: map pixels dropped at each side; threshold: keep score > threshold (strictly, so
+    0 keeps everything a sigmoid gives); nms_radius r > 0: keep only pixels equal to the max
+    of their (2r+1) x (2r+1) window (max-pool NMS; plateaus keep all their pixels); then the
+    ``max_keypoints`` highest, sorted by decreasing score (ties by raster order).
+    Returns (rows, cols, scores).
+    """
+    s = np.asarray(score, dtype=np.float32)
+    H, W = s.shape
+    valid = s > threshold
+    if margin > 0:
+        valid[:margin] = False
+        valid[H - margin :] = False
+        valid[:, :margin] = False
+        valid[:, W - margin :] = False
+    if nms_radius > 0:
+        k = 2 * int(nms_radius) + 1
+        local_max = cv2.dilate(s, np.ones((k, k), np.uint8), borderType=cv2.BORDER_REPLICATE)
+        valid &= s >= local_max
+    flat = np.flatnonzero(valid.ravel())
+    vals = s.ravel()[flat]
+    if max_keypoints is not None and 0 < max_keypoints < flat.size:
+        part = np.argpartition(-vals, max_keypoints - 1)[:max_keypoints]
+        flat, vals = flat[part], vals[part]
+    order = np.lexsort((flat, -vals))
+    flat, vals = flat[order], vals[order]
+    return (flat // W).astype(np.int64), (flat % W).astype(np.int64), vals
+
+
+def align_sparse(raw: np.ndarray, group_order: int) -> tuple[np.ndarray, np.ndarray]:
+    """Orientation index and aligned, L2-normalised descriptors from raw fields.
+
+    raw: (N, C_D * G) unaligned descriptors at N pixels, channel = field*G + g, field 0 =
+    orientation histogram. Returns (orient (N,) int64 in [0, G), desc (N, C_D*G) float32)
+    with ``desc[:, f*G + g] = raw[:, f*G + (g + orient) % G]`` normalised (the numpy twin
+    of ``ride_vo.ride.network.align_descriptors``).
+    """
+    N, D = raw.shape
+    G = group_order
+    fields = raw.reshape(N, D // G, G)
+    orient = fields[:, 0, :].argmax(axis=1)
+    idx = (np.arange(G)[None, :] + orient[:, None]) % G
+    aligned = np.take_along_axis(fields, idx[:, None, :], axis=2).reshape(N, D)
+    return orient.astype(np.int64), l2_normalise(aligned)
+
+
+def l2_normalise(d: np.ndarray, eps: float = 1e-12) -> np.ndarray:
+    d = np.asarray(d, dtype=np.float32)
+    n = np.linalg.norm(d, axis=1, keepdims=True)
+    return d / np.maximum(n, eps)
+
+
+def default_providers() -> list[str]:
+    import onnxruntime as ort
+
+    avail = ort.get_available_providers()
+    return [p for p in ("CUDAExecutionProvider", "CPUExecutionProvider") if p in avail]
+
+
+def make_session(model_path: str | Path, threads: int | None = None, providers: list | None = None):
+    """An onnxruntime InferenceSession with all graph optimisations; ``threads`` sets the
+    intra-op thread count (None = onnxruntime's default, one per physical core)."""
+    try:
+        import onnxruntime as ort
+    except ImportError as exc:  # pragma: no cover - onnxruntime is a dependency
+        raise NotAvailableError(f"onnxruntime is not installed ({exc})") from None
+    model_path = Path(model_path)
+    if not model_path.is_file():
+        raise InputError(f"model {model_path}: no such file (export one with ride-vo export)")
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    if threads is not None:
+        so.intra_op_num_threads = int(threads)
+        so.inter_op_num_threads = 1
+    try:
+        return ort.InferenceSession(str(model_path), so, providers=providers or default_providers())
+    except Exception as exc:  # noqa: BLE001 - onnxruntime raises its own types
+        raise InputError(f"model {model_path}: onnxruntime cannot load it ({exc})") from None
+
+
+class RideExtractor:
+    """RIDE keypoints and descriptors from ``model_path`` (an ONNX file + JSON sidecar).
+
+    max_keypoints: top-k (<= 0: all). input_size: None (native), int (longest side in px) or
+    (w, h): the image is resized before the network and keypoints are scaled back.
+    nms_radius: max-pool NMS radius in network-input px (0 = none, SiLK's default).
+    border_margin: extra network-input px dropped at each side beyond the ``border``
+    (18 px) the network never sees. score_threshold: keep score > threshold. threads:
+    onnxruntime intra-op threads. providers: onnxruntime providers (default CUDA when
+    available, else CPU). A sidecar's "dense" layout is accepted too.
+    """
+
+    def __init__(
+        self,
+        model_path: str | Path,
+        max_keypoints: int = 10000,
+        input_size: int | tuple[int, int] | None = None,
+        nms_radius: int = 0,
+        border_margin: int = 0,
+        score_threshold: float = 0.0,
+        threads: int | None = None,
+        providers: list[str] | None = None,
+    ) -> None:
+        self.model_path = Path(model_path)
+        self.meta = read_sidecar(self.model_path)
+        self.session = make_session(self.model_path, threads, providers)
+        self.max_keypoints = int(max_keypoints)
+        self.input_size = input_size
+        self.nms_radius = int(nms_radius)
+        self.border_margin = int(border_margin)
+        self.score_threshold = float(score_threshold)
+        self.border = int(self.meta["border"])
+        self.group_order = int(self.meta["group_order"])
+        self.equivariant = bool(self.meta.get("equivariant", self.group_order > 1))
+        self.descriptor_dim = int(self.meta["descriptor_dim"])
+        self.outputs = list(self.meta["outputs"])
+        inp = self.meta["input"]
+        self._scale = float(inp.get("scale", 1.0 / 255.0))
+        self._mean = float(inp.get("mean", 0.0))
+        self._std = float(inp.get("std", 1.0))
+        self.name = str(self.meta.get("name", self.model_path.stem))
+
+    def __repr__(self) -> str:
+        return (
+            f"RideExtractor({str(self.model_path)!r}, max_keypoints={self.max_keypoints}, "
+            f"input_size={self.input_size}, nms_radius={self.nms_radius})"
+        )
+
+    # -- steps, public so that benchmarks and tests can time or check each one ----------
+
+    def preprocess(self, image: np.ndarray) -> tuple[np.ndarray, tuple[int, int], tuple[int, int]]:
+        """uint8 gray/BGR image -> (network input [1,1,h,w] float32, image (w,h), net (w,h))."""
+        img = np.asarray(image)
+        if img.ndim == 3 and img.shape[2] == 3:
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        elif img.ndim == 3 and img.shape[2] == 1:
+            img = img[:, :, 0]
+        if img.ndim != 2:
+            raise InputError(f"image of shape {np.shape(image)}: expected H x W or H x W x 3")
+        h, w = img.shape
+        nw, nh = net_input_size((w, h), self.input_size)
+        if nw <= 2 * self.border or nh <= 2 * self.border:
+            raise InputError(
+                f"image {w}x{h} (network input {nw}x{nh}) is too small for {self.name}: "
+                f"needs more than {2 * self.border} px per side"
+            )
+        if (nw, nh) != (w, h):
+            interp = cv2.INTER_AREA if nw < w and nh < h else cv2.INTER_LINEAR
+            img = cv2.resize(img, (nw, nh), interpolation=interp)
+        if img.dtype == np.uint8:
+            x = img.astype(np.float32) * np.float32(self._scale)
+        else:
+            x = img.astype(np.float32)  # float images are taken as already in [0, 1]
+        if self._mean != 0.0 or self._std != 1.0:
+            x = (x - np.float32(self._mean)) / np.float32(self._std)
+        return x[None, None], (w, h), (nw, nh)
+
+    def run_network(self, x: np.ndarray) -> list[np.ndarray]:
+        return self.session.run(None, {"image": x})
+
+    def __call__(self, image: np.ndarray) -> Features:
+        x, image_size, net_size = self.preprocess(image)
+        outs = dict(zip(self.outputs, self.run_network(x)))
+        score = outs["score"][0, 0]
+        rows, cols, vals = select_keypoints(
+            score, self.max_keypoints, self.nms_radius, self.border_margin, self.score_threshold
+        )
+        if "desc_raw" in outs:
+            raw = outs["desc_raw"][0][:, rows, cols].T  # (N, D)
+            if self.equivariant:
+                orient, desc = align_sparse(raw, self.group_order)
+            else:
+                orient, desc = None, l2_normalise(raw)
+        else:
+            desc = np.ascontiguousarray(outs["descriptors"][0][:, rows, cols].T, dtype=np.float32)
+            orient = outs["orientation"][0][rows, cols] if self.equivariant else None
+        if orient is None:
+            ori = np.full(rows.shape, np.nan, np.float32)
+        else:
+            ori = (orient.astype(np.float32) * np.float32(360.0 / self.group_order)) % 360.0
+        xy_net = np.stack([cols + self.border, rows + self.border], axis=1).astype(np.float32)
+        kps = xy_net if net_size == image_size else to_image_pixels(xy_net, net_size, image_size)
+        return Features(
+            kps.astype(np.float32),
+            vals.astype(np.float32),
+            desc.astype(np.float32, copy=False),
+            ori.astype(np.float32),
+            image_size,
+        )
+
+
+def default_threads() -> int | None:
+    """RIDE_VO_THREADS from the environment, else None (onnxruntime's default)."""
+    v = os.environ.get("RIDE_VO_THREADS")
+    return int(v) if v else None
+
+
+def extractor_info(ex: RideExtractor) -> dict[str, Any]:
+    return {
+        "model": str(ex.model_path),
+        "name": ex.name,
+        "descriptor_dim": ex.descriptor_dim,
+        "border": ex.border,
+        "providers": ex.session.get_providers(),
+    }
