@@ -81,9 +81,9 @@ def test_rotation_90_matches_are_correct(
     err = np.linalg.norm(pred - f1.keypoints[m[:, 1]], axis=1)
     correct = err < 3.0
     assert correct.mean() >= min_correct
-    # OpenCV's angle is clockwise as displayed: a counter-clockwise turn by 90 deg
-    # lowers it by 90 deg (mod 360)
-    d = (f1.orientations[m[correct, 1]] - f0.orientations[m[correct, 0]] + 90.0) % 360.0
+    # orientations are counter-clockwise as displayed (as RIDE's): a counter-clockwise
+    # turn of the image by 90 deg raises them by 90 deg (mod 360)
+    d = (f1.orientations[m[correct, 1]] - f0.orientations[m[correct, 0]] - 90.0) % 360.0
     d = np.minimum(d, 360.0 - d)
     assert np.median(d) < 5.0
 
@@ -95,7 +95,7 @@ def test_input_size_returns_given_image_pixels() -> None:
     yy, xx = np.mgrid[0:h, 0:w]
     img = 40 + 180 * np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * 8.0**2))
     img = img.astype(np.uint8)
-    for size in (None, 200):
+    for size in (None, 200, (200, 150), (400, 300)):
         f = load_extractor("sift", input_size=size)(img)
         assert f.image_size == (w, h)
         assert len(f) >= 1
@@ -138,7 +138,9 @@ def test_max_keypoints_keeps_strongest() -> None:
     full = load_extractor("sift", max_keypoints=None)(img)
     top = load_extractor("sift", max_keypoints=10)(img)
     assert len(full) > 10 and len(top) == 10
-    assert np.isclose(top.scores.min(), np.sort(full.scores)[-10])
+    np.testing.assert_array_equal(top.scores, np.sort(full.scores)[::-1][:10])
+    assert np.all(np.diff(full.scores) <= 0)  # strongest first
+    assert len(load_extractor("sift", max_keypoints=0)(img)) == len(full)
 
 
 def test_border_threshold_and_nms() -> None:
@@ -152,7 +154,7 @@ def test_border_threshold_and_nms() -> None:
     full = load_extractor("sift")(img)
     t = float(np.median(full.scores))
     f = load_extractor("sift", score_threshold=t)(img)
-    assert np.all(f.scores >= t) and 0 < len(f) < len(full)
+    assert np.all(f.scores > t) and 0 < len(f) < len(full)
 
 
 def test_rootsift_unit_norm() -> None:

@@ -8,16 +8,17 @@
 - descriptors: SIFT float32 L2-normalised (128-d; ``rootsift=True`` gives RootSIFT, also
   unit L2 norm); ORB uint8 (32 bytes = 256 bits), AKAZE uint8 (61 bytes = 486 bits):
   packed binary strings, compared by Hamming distance.
-- orientations: OpenCV's ``KeyPoint.angle`` in degrees in [0, 360), measured from the +x
-  axis towards the +y axis of the image (y points down), i.e. CLOCKWISE as displayed.
-  Rotating the image counter-clockwise (as displayed) by a degrees changes the angle of the
-  corresponding keypoint by -a (mod 360). NaN where the method gives none.
+- orientations: degrees in [0, 360), COUNTER-CLOCKWISE as displayed (image y axis down),
+  the same convention as RIDE (ride_vo.features.ride): rotating the image content by a
+  degrees counter-clockwise on screen raises the orientation of the corresponding keypoint
+  by a (mod 360). This is 360 - OpenCV's ``KeyPoint.angle`` (OpenCV measures from +x
+  towards +y, i.e. clockwise as displayed). NaN where the method gives none.
 
 Optional post-selection common to all three (applied after detection, in the given image's
 pixels): ``border_margin`` (drop keypoints closer than this to the border, px),
-``score_threshold`` (drop responses below it), ``nms_radius`` (greedy non-maximum
-suppression: keep the strongest keypoint within this radius, px), then ``max_keypoints``
-strongest.
+``score_threshold`` (keep responses above it), ``nms_radius`` (greedy non-maximum
+suppression: keep the strongest keypoint within this radius, px), then the
+``max_keypoints`` strongest (``None`` or <= 0: all), sorted by decreasing score.
 """
 
 from __future__ import annotations
@@ -51,20 +52,36 @@ def to_gray_uint8(image: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(image)
 
 
-def resize_longest(gray: np.ndarray, input_size: int | None) -> tuple[np.ndarray, float, float]:
-    """Resize so the longest side is ``input_size`` px (None: unchanged).
+def target_size(w: int, h: int, input_size: int | tuple[int, int] | None) -> tuple[int, int]:
+    """(w', h') to extract at: unchanged for None, longest side = ``input_size`` for an int
+    (aspect kept), exactly (w', h') for a pair."""
+    if input_size is None:
+        return w, h
+    if isinstance(input_size, (tuple, list)):
+        if len(input_size) != 2 or min(input_size) < 1:
+            raise InputError(f"input_size: expected (width, height) > 0, got {input_size}")
+        return int(input_size[0]), int(input_size[1])
+    if input_size < 1:
+        raise InputError(f"input_size: must be a positive number of pixels, got {input_size}")
+    s = input_size / max(h, w)
+    return max(1, round(w * s)), max(1, round(h * s))
+
+
+def resize_longest(
+    gray: np.ndarray, input_size: int | tuple[int, int] | None
+) -> tuple[np.ndarray, float, float]:
+    """Resize to :func:`target_size` (None: unchanged).
 
     Returns the resized image and the per-axis factors (sx, sy) = original / resized size,
     so that a pixel-centre coordinate maps back as x = (x' + 0.5) * sx - 0.5.
     """
     h, w = gray.shape
-    if input_size is None or max(h, w) == input_size or h == 0 or w == 0:
+    if h == 0 or w == 0:
         return gray, 1.0, 1.0
-    if input_size < 1:
-        raise InputError(f"input_size: must be a positive number of pixels, got {input_size}")
-    s = input_size / max(h, w)
-    nw, nh = max(1, round(w * s)), max(1, round(h * s))
-    interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
+    nw, nh = target_size(w, h, input_size)
+    if (nw, nh) == (w, h):
+        return gray, 1.0, 1.0
+    interp = cv2.INTER_AREA if nw * nh < w * h else cv2.INTER_LINEAR
     return cv2.resize(gray, (nw, nh), interpolation=interp), w / nw, h / nh
 
 
@@ -99,15 +116,15 @@ class ClassicalExtractor:
     def __init__(
         self,
         max_keypoints: int | None = DEFAULT_MAX_KEYPOINTS,
-        input_size: int | None = None,
+        input_size: int | tuple[int, int] | None = None,
         nms_radius: float = 0,
         border_margin: float = 0,
         score_threshold: float | None = None,
         threads: int | None = None,
         **cv_options: Any,
     ) -> None:
-        if max_keypoints is not None and max_keypoints < 1:
-            raise InputError(f"max_keypoints: must be >= 1 or None, got {max_keypoints}")
+        if max_keypoints is not None and max_keypoints <= 0:
+            max_keypoints = None  # as RideExtractor: <= 0 means all
         if threads is not None and threads < 1:
             raise InputError(f"threads: must be >= 1 or None, got {threads}")
         self.max_keypoints = max_keypoints
@@ -159,8 +176,9 @@ class ClassicalExtractor:
         xy[:, 0] = (xy[:, 0] + 0.5) * sx - 0.5
         xy[:, 1] = (xy[:, 1] + 0.5) * sy - 0.5
         scores = np.array([k.response for k in kps], np.float32)
-        angles = np.array([k.angle for k in kps], np.float32)
-        angles[angles < 0] = np.nan  # OpenCV uses -1 for "no orientation"
+        cv_angle = np.array([k.angle for k in kps], np.float32)
+        # OpenCV's angle is clockwise as displayed; -1 means "no orientation"
+        angles = np.where(cv_angle < 0, np.nan, (360.0 - cv_angle) % 360.0).astype(np.float32)
         desc = self._descriptors(desc)
         return self._select(Features(xy, scores, desc, angles, size))
 
@@ -175,14 +193,12 @@ class ClassicalExtractor:
             x, y = f.keypoints[:, 0], f.keypoints[:, 1]
             keep &= (x >= m) & (y >= m) & (x <= w - 1 - m) & (y <= h - 1 - m)
         if self.score_threshold is not None:
-            keep &= f.scores >= self.score_threshold
+            keep &= f.scores > self.score_threshold
         f = f.subset(np.flatnonzero(keep))
         if self.nms_radius > 0:
             f = f.subset(radius_nms(f.keypoints, f.scores, self.nms_radius))
-        if self.max_keypoints is not None and len(f) > self.max_keypoints:
-            top = np.argsort(-f.scores, kind="stable")[: self.max_keypoints]
-            f = f.subset(np.sort(top))
-        return f
+        order = np.argsort(-f.scores, kind="stable")  # strongest first, as RideExtractor
+        return f.subset(order[: self.max_keypoints])
 
 
 class SIFTExtractor(ClassicalExtractor):

@@ -1,0 +1,123 @@
+"""load_extractor / available_extractors: names, options, errors, a learned model end to end."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from ride_vo.errors import InputError, NotAvailableError
+from ride_vo.features import (
+    CLASSICAL_NAMES,
+    LEARNED,
+    NAMES,
+    available_extractors,
+    default_model_path,
+    load_extractor,
+)
+from ride_vo.features.base import Features
+from ride_vo.matching import match
+
+
+def blob_image(w: int = 160, h: int = 128, n: int = 80, seed: int = 0) -> np.ndarray:
+    """Random Gaussian blobs on grey (the same fixture as tests/test_classical.py)."""
+    rng = np.random.default_rng(seed)
+    img = np.full((h, w), 90.0, np.float32)
+    yy, xx = np.mgrid[0:h, 0:w]
+    for _ in range(n):
+        x, y = rng.uniform(0, w), rng.uniform(0, h)
+        s, a = rng.uniform(1.5, 6.0), rng.uniform(-120, 120)
+        img += a * np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * s * s))
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def rot90_ccw(points: np.ndarray, width: int) -> np.ndarray:
+    """(x, y) -> its pixel in np.rot90(image): (y, width - 1 - x)."""
+    return np.stack([points[:, 1], width - 1 - points[:, 0]], axis=1)
+
+
+def test_names_and_availability() -> None:
+    assert set(NAMES) == {"ride", "ride-l", "ride-t", "silk", "sift", "orb", "akaze"}
+    info = {i.name: i for i in available_extractors()}
+    assert set(info) == set(NAMES)
+    for name in CLASSICAL_NAMES:
+        assert info[name].available and info[name].kind == "classical"
+    for name in LEARNED:
+        assert info[name].kind == "learned"
+        assert info[name].available == default_model_path(name).is_file()
+
+
+@pytest.mark.parametrize("name", CLASSICAL_NAMES)
+def test_classical_by_name_case_insensitive(name: str) -> None:
+    f = load_extractor(name.upper(), max_keypoints=5)(blob_image())
+    assert isinstance(f, Features) and 0 < len(f) <= 5
+
+
+def test_unknown_name_and_options() -> None:
+    with pytest.raises(InputError, match="unknown extractor 'surf'"):
+        load_extractor("surf")
+    with pytest.raises(InputError, match="learned"):
+        load_extractor("sift", model_path="x.onnx")
+
+
+@pytest.mark.parametrize("name", LEARNED)
+def test_missing_model_says_which_file_and_how(name: str, tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("RIDE_VO_MODEL_DIR", str(tmp_path))
+    with pytest.raises(NotAvailableError) as e:
+        load_extractor(name)
+    msg = str(e.value)
+    assert str(tmp_path / f"{name}.onnx") in msg
+    assert "ride-vo train" in msg and "ride-vo export" in msg
+    info = {i.name: i for i in available_extractors()}
+    assert not info[name].available and str(tmp_path) in info[name].detail
+    with pytest.raises(NotAvailableError, match="elsewhere.onnx"):
+        load_extractor(name, model_path=tmp_path / "elsewhere.onnx")
+
+
+def test_default_model_dir_is_repository_model_folder(monkeypatch) -> None:
+    from pathlib import Path
+
+    monkeypatch.delenv("RIDE_VO_MODEL_DIR", raising=False)
+    repo = Path(__file__).resolve().parents[1]
+    assert default_model_path("ride") == repo / "model" / "ride.onnx"
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    pytest.importorskip("torch")
+    pytest.importorskip("e2cnn")
+    pytest.importorskip("onnx")
+    from ride_vo.ride.export import export_random
+
+    d = tmp_path_factory.mktemp("models")
+    return export_random("ride-tiny", d / "ride-t.onnx", seed=0)
+
+
+def test_learned_extractor_end_to_end(tiny_model, monkeypatch) -> None:
+    """A random-weight equivariant network through load_extractor: the interface, and
+    90-degree rotation matching (exact equivariance, so almost all MNN matches hold)."""
+    monkeypatch.setenv("RIDE_VO_MODEL_DIR", str(tiny_model.parent))
+    info = {i.name: i for i in available_extractors()}
+    assert info["ride-t"].available
+    ex = load_extractor("ride-t", max_keypoints=200, threads=1)
+    with pytest.raises(InputError, match="bad option"):
+        load_extractor("ride-t", no_such_option=1)
+    img = blob_image()
+    f0 = ex(img)
+    f1 = ex(np.ascontiguousarray(np.rot90(img)))
+    assert len(f0) == 200 and f0.descriptors.dtype == np.float32
+    assert f0.image_size == (160, 128)
+    m = match(f0, f1, "mnn")
+    err = np.linalg.norm(rot90_ccw(f0.keypoints[m[:, 0]], 160) - f1.keypoints[m[:, 1]], axis=1)
+    assert len(m) >= 100
+    assert (err < 1.0).mean() > 0.9
+
+
+def test_runtime_imports_without_torch() -> None:
+    code = (
+        "import sys; import ride_vo.features, ride_vo.features.classical, ride_vo.matching; "
+        "import ride_vo.features.ride; assert 'torch' not in sys.modules, 'torch imported'"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
