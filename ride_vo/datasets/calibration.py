@@ -32,6 +32,7 @@ half of the image (the typical sign of a calibration made at another resolution,
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -200,11 +201,22 @@ def _fs_value(fs: cv2.FileStorage, key: str) -> Any:
     return None if mat is None else np.asarray(mat)
 
 
+def _cv_error_text(exc: BaseException) -> str:
+    """The useful part of an OpenCV parse error: ``line N: what`` (file name dropped)."""
+    err = exc if isinstance(exc, cv2.error) else (exc.__cause__ or exc.__context__ or exc)
+    text = " ".join(str(err).split())
+    m = re.search(r"\((\d+)\):\s*(.*?)'?$", text)
+    if m:
+        return f"line {m.group(1)}: {m.group(2).rstrip(chr(39))}"
+    m = re.search(r"error: \(-?\d+:([^)]*)\)", text)
+    return m.group(1).strip() if m else "parse error"
+
+
 def _read_filestorage(path: Path, image_size: tuple[int, int] | None) -> StereoCalibration:
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     except (cv2.error, SystemError) as exc:
-        msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else "parse error"
+        msg = _cv_error_text(exc)
         raise InputError(
             f"calibration {path}: cannot parse as OpenCV FileStorage ({msg})"
         ) from None

@@ -130,3 +130,12 @@ def associate_by_frame_number(gt: GroundTruth, frame_numbers: list[int]) -> dict
             f"ground truth {gt.path}: its frame numbers match none of the sequence's frames"
         )
     return out
+
+
+def poses_for_frames(
+    gt: GroundTruth, frame_numbers: list[int], frame_times: np.ndarray
+) -> dict[int, np.ndarray]:
+    """frame index -> T_wc (mm): by frame number when the header has a rule, else by time."""
+    if gt.has_frame_rule:
+        return associate_by_frame_number(gt, frame_numbers)
+    return associate_by_timestamp(gt, frame_times)
