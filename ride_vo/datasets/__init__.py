@@ -58,6 +58,11 @@ def detect_format(path: str | Path) -> str:
         return "scared"
     if list_images(p):
         return "mono"
+    keyframes = sorted(q.name for q in p.glob("keyframe_*") if q.is_dir())
+    if keyframes:
+        raise InputError(
+            f"{p} is a SCARED dataset folder: open one keyframe folder, e.g. {p / keyframes[0]}"
+        )
     raise InputError(f"{p} matches no known sequence format: {FORMATS_EXPECTED}")
 
 
