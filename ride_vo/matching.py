@@ -117,6 +117,19 @@ def _out(i: np.ndarray, j: np.ndarray, s: np.ndarray, return_scores: bool) -> An
     return (m, s.astype(np.float32)) if return_scores else m
 
 
+def _update_columns(s: np.ndarray, r0: int, col_best: np.ndarray, col_arg: np.ndarray) -> None:
+    """Running column max / argmax over row blocks; the first row wins ties, as a dense
+    argmax would. Only the columns that improve are arg-maxed (argmax along axis 0 of a
+    C-ordered block is several times slower than max)."""
+    cm = s.max(0)
+    better = np.flatnonzero(cm > col_best)
+    if better.size == 0:
+        return
+    col_best[better] = cm[better]
+    sub = s if better.size == s.shape[1] else s[:, better]
+    col_arg[better] = sub.argmax(0) + r0
+
+
 def _row_col_best(
     metric: _Metric, block_elements: int | None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -131,11 +144,7 @@ def _row_col_best(
         a = s.argmax(1)
         row_arg[r0:r1] = a
         row_max[r0:r1] = s[np.arange(r1 - r0), a]
-        ca = s.argmax(0)
-        cm = s[ca, np.arange(n1)]
-        better = cm > col_max  # strict: the first row wins ties, as a dense argmax would
-        col_max[better] = cm[better]
-        col_arg[better] = ca[better] + r0
+        _update_columns(s, r0, col_max, col_arg)
     return row_arg, row_max, col_arg
 
 
@@ -188,26 +197,16 @@ def match_ratio(
     col_arg = np.zeros(n1, np.int64)
     for r0, r1 in _blocks(n0, n1, block_elements):
         s = metric.block(r0, r1)
+        if mutual:
+            _update_columns(s, r0, col_max, col_arg)
         rows = np.arange(r1 - r0)
-        if n1 >= 2:
-            top2 = np.argpartition(-s, 1, axis=1)[:, :2]
-            v = s[rows[:, None], top2]
-            first = v[:, 1] > v[:, 0]
-            best = np.where(first, top2[:, 1], top2[:, 0])
-            sb = np.where(first, v[:, 1], v[:, 0])
-            ss = np.where(first, v[:, 0], v[:, 1])
-            d2[r0:r1] = metric.distance(ss)
-        else:
-            best = np.zeros(r1 - r0, np.int64)
-            sb = s[:, 0]
+        best = s.argmax(1)  # two max passes: much faster than argpartition
+        sb = s[rows, best]
         nn[r0:r1] = best
         d1[r0:r1] = metric.distance(sb)
-        if mutual:
-            ca = s.argmax(0)
-            cm = s[ca, np.arange(n1)]
-            better = cm > col_max
-            col_max[better] = cm[better]
-            col_arg[better] = ca[better] + r0
+        if n1 >= 2:
+            s[rows, best] = -np.inf
+            d2[r0:r1] = metric.distance(s.max(1))
     with np.errstate(divide="ignore", invalid="ignore"):
         r = np.where(np.isinf(d2), 0.0, d1 / d2)
     ok = d1 < ratio * d2
@@ -231,8 +230,8 @@ def match_dual_softmax(
 
     S = cosine similarity, P = softmax_rows(S / t) * softmax_cols(S / t); keep (i, j) when
     j = argmax_j P[i], i = argmax_i P[:, j] and P[i, j] > threshold. Two blockwise passes:
-    the first gives exact row and (online, max-shifted) column log-sum-exps, the second
-    log P = 2 S / t - lse_row[i] - lse_col[j]. Scores: P of the kept pairs.
+    the first gives the row and column log-sum-exps, the second
+    log P = 2 S / t - lse_row[i] - lse_col[j] and its row / column argmax. Scores: P of the kept pairs.
     """
     if temperature <= 0:
         raise ValueError(f"temperature must be > 0, got {temperature}")
@@ -241,44 +240,60 @@ def match_dual_softmax(
     if n0 == 0 or n1 == 0:
         return _empty(return_scores)
     inv_t = 1.0 / float(temperature)
-    lse_row = np.empty(n0, np.float64)
-    col_m = np.full(n1, -np.inf, np.float64)
-    col_s = np.zeros(n1, np.float64)
     blocks = list(_blocks(n0, n1, block_elements))
-    for r0, r1 in blocks:
-        z = metric.cosine_block(r0, r1)
-        z *= inv_t
-        rm = z.max(1, keepdims=True)
-        lse_row[r0:r1] = rm[:, 0] + np.log(np.exp(z - rm).sum(1, dtype=np.float64))
-        bm = z.max(0).astype(np.float64)
-        new_m = np.maximum(col_m, bm)
-        z -= new_m[None, :].astype(np.float32)
-        np.exp(z, out=z)
-        col_s = col_s * np.exp(col_m - new_m) + z.sum(0, dtype=np.float64)
-        col_m = new_m
-    lse_col = (col_m + np.log(col_s)).astype(np.float32)
-    lse_row32 = lse_row.astype(np.float32)
+    lse_row, lse_col = _dual_softmax_lse(metric, blocks, inv_t)
     row_arg = np.empty(n0, np.int64)
     row_best = np.empty(n0, np.float32)
     col_best = np.full(n1, -np.inf, np.float32)
     col_arg = np.zeros(n1, np.int64)
     for r0, r1 in blocks:
-        lp = metric.cosine_block(r0, r1)
+        lp = metric.cosine_block(r0, r1)  # -> log P, in place
         lp *= 2.0 * inv_t
-        lp -= lse_row32[r0:r1, None]
+        lp -= lse_row[r0:r1, None]
         lp -= lse_col[None, :]
         a = lp.argmax(1)
         row_arg[r0:r1] = a
         row_best[r0:r1] = lp[np.arange(r1 - r0), a]
-        ca = lp.argmax(0)
-        cm = lp[ca, np.arange(n1)]
-        better = cm > col_best
-        col_best[better] = cm[better]
-        col_arg[better] = ca[better] + r0
+        _update_columns(lp, r0, col_best, col_arg)
     p = np.exp(row_best)
     ok = (col_arg[row_arg] == np.arange(n0)) & (p > threshold)
     i = np.flatnonzero(ok)
     return _out(i, row_arg[i], p[i], return_scores)
+
+
+def _dual_softmax_lse(
+    metric: _Metric, blocks: list[tuple[int, int]], inv_t: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column log-sum-exp of S / t (float32), one blockwise pass.
+
+    Cosines lie in [-1, 1], so exp(S/t - 1/t) lies in [exp(-2/t), 1]: one exp per element
+    with a fixed shift, exact up to float32 rounding, while 2/t < 80 (no underflow); for
+    smaller temperatures the row max and an online, max-shifted column sum are used.
+    """
+    n0, n1 = metric.shape
+    lse_row = np.empty(n0, np.float32)
+    col_s = np.zeros(n1, np.float64)
+    if 2.0 * inv_t < 80.0:
+        for r0, r1 in blocks:
+            e = metric.cosine_block(r0, r1)
+            e -= 1.0
+            e *= inv_t
+            np.exp(e, out=e)
+            lse_row[r0:r1] = np.log(e.sum(1, dtype=np.float64)) + inv_t
+            col_s += e.sum(0, dtype=np.float64)
+        return lse_row, (np.log(col_s) + inv_t).astype(np.float32)
+    col_m = np.full(n1, -np.inf, np.float64)
+    for r0, r1 in blocks:
+        z = metric.cosine_block(r0, r1)
+        z *= inv_t
+        rm = z.max(1, keepdims=True)
+        lse_row[r0:r1] = rm[:, 0] + np.log(np.exp(z - rm).sum(1, dtype=np.float64))
+        new_m = np.maximum(col_m, z.max(0).astype(np.float64))
+        z -= new_m[None, :].astype(np.float32)
+        np.exp(z, out=z)
+        col_s = col_s * np.exp(col_m - new_m) + z.sum(0, dtype=np.float64)
+        col_m = new_m
+    return lse_row, (col_m + np.log(col_s)).astype(np.float32)
 
 
 _MATCHERS = {"mnn": match_mnn, "ratio": match_ratio, "dual_softmax": match_dual_softmax}

@@ -180,12 +180,17 @@ def test_blockwise_equals_dense(kind: str) -> None:
         d_1, d_2 = -top[:, -1], -top[:, -2]
     ok = np.flatnonzero(d_1 < 0.8 * d_2)
     ratio_ref = np.stack([ok, sim.argmax(1)[ok]], 1)
+    mutual = ok[sim.argmax(0)[sim.argmax(1)[ok]] == ok]
+    mutual_ref = np.stack([mutual, sim.argmax(1)[mutual]], 1)
     for block in (None, 1, 37, 5000, 10**9):
         m = match(d0, d1, "mnn", block_elements=block)
         np.testing.assert_array_equal(m, mnn_ref)
         m = match(d0, d1, "ratio", block_elements=block)
         np.testing.assert_array_equal(m, ratio_ref)
-    assert len(mnn_ref) > 50 and len(ratio_ref) > 20  # not vacuous
+        m = match(d0, d1, "ratio", mutual=True, block_elements=block)
+        np.testing.assert_array_equal(m, mutual_ref)
+    assert len(mnn_ref) > 50 and len(mutual_ref) > 20  # not vacuous
+    assert len(mutual_ref) < len(ratio_ref) or len(mnn_ref) < n0
     if kind == "float":
         ref = dense_dual_softmax(d0, d1, 0.1, 0.5)
         assert len(ref) > 50
@@ -232,7 +237,7 @@ def test_gms_keeps_consistent_motion_drops_outliers() -> None:
     is_in = kept[:, 0] < n_in
     recall = is_in.sum() / n_in
     precision = is_in.mean()
-    # measured: see the report (2-core CPU)
+    # measured with this seed: 2885 kept, recall 0.96, precision 0.998
     assert recall > 0.8, recall
     assert precision > 0.97, precision
     assert gms_filter(f0, f1, matches[:0]).shape == (0, 2)
