@@ -32,6 +32,9 @@ import numpy as np
 from ride_vo.datasets.base import StereoCalibration
 from ride_vo.errors import InputError
 
+# iterative undistortion of points: to convergence, not OpenCV's default 5 iterations
+_CRIT = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+
 
 class Rectification:
     """Rectification of one calibration. Attributes (all float64 unless stated):
@@ -136,7 +139,21 @@ class Rectification:
         pts = np.asarray(pts, np.float64).reshape(-1, 1, 2)
         if len(pts) == 0:
             return np.zeros((0, 2))
-        out = cv2.undistortPoints(pts, self._K1, self._D1, R=self.R1, P=self.K)
+        out = cv2.undistortPoints(pts, self._K1, self._D1, R=self.R1, P=self.K, criteria=_CRIT)
+        return out.reshape(-1, 2)
+
+    def rectify_points_right(self, pts: np.ndarray) -> np.ndarray:
+        """Raw-right pixel coordinates (N, 2) -> rectified-right pixel coordinates (N, 2)."""
+        if not self.is_stereo:
+            raise InputError("rectification: monocular calibration has no right camera")
+        c = self.calibration
+        D2 = np.zeros(5) if c.D_right is None else np.asarray(c.D_right, np.float64).ravel()
+        pts = np.asarray(pts, np.float64).reshape(-1, 1, 2)
+        if len(pts) == 0:
+            return np.zeros((0, 2))
+        out = cv2.undistortPoints(
+            pts, np.asarray(c.K_right, np.float64), D2, R=self.R2, P=self.P2, criteria=_CRIT
+        )
         return out.reshape(-1, 2)
 
     def rectify_depth(self, depth_mm: np.ndarray) -> np.ndarray:
