@@ -88,6 +88,31 @@ def test_rotation_90_matches_are_correct(
     assert np.median(d) < 5.0
 
 
+@pytest.mark.parametrize(
+    ("name", "min_matches", "min_correct"),
+    # measured on this fixture (2-core CPU), mnn / ratio: sift 35 at 1.00 / 36 at 0.92,
+    # orb 8 at 0.62 / 7 at 0.71, akaze 12 at 0.75 / 9 at 0.89 (few keypoints in 160x128)
+    [("sift", 25, 0.85), ("orb", 5, 0.5), ("akaze", 7, 0.6)],
+)
+@pytest.mark.parametrize("method", ["mnn", "ratio"])
+def test_rotation_45_interpolated(name: str, method: str, min_matches: int, min_correct: float):
+    import cv2
+
+    img = blob_image()
+    h, w = img.shape
+    a = cv2.getRotationMatrix2D(((w - 1) / 2, (h - 1) / 2), 45.0, 1.0)  # + = CCW on screen
+    rot = cv2.warpAffine(img, a, (w, h), flags=cv2.INTER_LINEAR, borderValue=90)
+    ex = load_extractor(name)
+    f0, f1 = ex(img), ex(rot)
+    m = match(f0, f1, method)
+    assert len(m) >= min_matches
+    pred = f0.keypoints[m[:, 0]] @ a[:, :2].T + a[:, 2]
+    correct = np.linalg.norm(pred - f1.keypoints[m[:, 1]], axis=1) < 3.0
+    assert correct.mean() >= min_correct
+    d = (f1.orientations[m[correct, 1]] - f0.orientations[m[correct, 0]] - 45.0) % 360.0
+    assert np.median(np.minimum(d, 360.0 - d)) < 6.0  # measured 1.8-3.9 deg
+
+
 def test_input_size_returns_given_image_pixels() -> None:
     """A single Gaussian blob at a known sub-pixel position, found by SIFT after a 2x
     down-scale, is reported at its position in the given image."""
