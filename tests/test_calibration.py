@@ -189,7 +189,7 @@ def test_missing_or_unknown_files(tmp_path):
     with pytest.raises(InputError, match="unknown calibration format"):
         read_calibration(tmp_path / "c.txt")
     (tmp_path / "c.yaml").write_text("")
-    with pytest.raises(InputError, match="c.yaml"):
+    with pytest.raises(InputError, match="c.yaml: empty file"):
         read_calibration(tmp_path / "c.yaml")
 
 

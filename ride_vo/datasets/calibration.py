@@ -177,6 +177,8 @@ def read_calibration(
     path = Path(path)
     if not path.is_file():
         raise InputError(f"calibration {path}: file not found")
+    if path.stat().st_size == 0:
+        raise InputError(f"calibration {path}: empty file")
     suffix = path.suffix.lower()
     if suffix == ".json":
         return _read_json(path, image_size)
