@@ -73,6 +73,10 @@ def test_stereo_folder_reads_frames_calibration_and_timestamps(tmp_path):
     assert not seq.has_ground_truth and seq.ground_truth() is None
     assert [f.index for f in seq] == list(range(12))
     assert open_sequence(tmp_path, fps=10)[3].timestamp == pytest.approx(0.3)
+    (tmp_path / "fps.txt").write_text("5\n")
+    assert open_sequence(tmp_path)[3].timestamp == pytest.approx(0.6)
+    assert open_sequence(tmp_path, fps=10)[3].timestamp == pytest.approx(0.3)
+    (tmp_path / "fps.txt").unlink()
     rect = seq.rectification
     assert rect is seq.rectification  # computed once
     assert rect.baseline_mm == pytest.approx(4.0, abs=1e-6)
@@ -111,6 +115,11 @@ def test_stereo_folder_times_ground_truth_and_depth(tmp_path):
     d3 = seq[3].depth_mm
     assert d3[5, 5] == pytest.approx(100.0) and np.isnan(d3[1, 1])
     assert seq[1].depth_mm is None
+    # rectify_frame: identity rig (same K, R = I, no distortion) up to the alpha=0 zoom
+    rf = seq.rectification.rectify_frame(seq[2])
+    assert rf.meta["rectified"] and rf.left.shape == (H, W, 3) and rf.right.shape == (H, W, 3)
+    assert np.nanmedian(rf.depth_mm) == pytest.approx(42.5, rel=1e-5)
+    np.testing.assert_allclose(rf.T_wc, seq[2].T_wc)
 
 
 def test_explicit_ground_truth_in_mm_with_frame_rule(tmp_path):
@@ -231,6 +240,8 @@ def test_scared_d9_loads_and_rectifies(scared_d9: Path):
     dx = np.array([k1[m.queryIdx].pt[0] - k2[m.trainIdx].pt[0] for m in good])
     assert np.median(np.abs(dy)) < 1.0
     assert np.median(dx) > 0  # left sees points further right: positive disparity
+    # the folder states 5 fps (EXTRACTION_INFO.txt): frame_0000n.jpg at (n - 1) * 0.2 s
+    assert seq[1].timestamp == pytest.approx(0.2) and seq[190].timestamp == pytest.approx(38.0)
 
 
 @pytest.mark.shared_data

@@ -122,6 +122,9 @@ def test_pose_to_rectified():
     X_raw = np.linalg.inv(T_wc) @ X_w
     X_rect = np.linalg.inv(rect.pose_to_rectified(T_wc)) @ X_w
     np.testing.assert_allclose(X_rect[:3], rect.R1 @ X_raw[:3], atol=1e-12)
+    np.testing.assert_allclose(
+        rect.pose_from_rectified(rect.pose_to_rectified(T_wc)), T_wc, atol=1e-12
+    )
 
 
 def test_monocular_undistort_only():

@@ -16,10 +16,13 @@ Anything else is an ``InputError``. Every reader returns a
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 from ride_vo.datasets.base import Frame, Sequence, StereoCalibration
 from ride_vo.errors import InputError
+
+log = logging.getLogger(__name__)
 
 __all__ = ["Frame", "Sequence", "StereoCalibration", "open_sequence", "detect_format"]
 
@@ -82,9 +85,18 @@ def open_sequence(
     length (px) for a monocular sequence without a calibration file. ``calibration``:
     a calibration file overriding the one found in the folder. ``ground_truth``: a TUM
     file overriding ``groundtruth.txt``. ``fps``: frame rate for timestamps when the
-    sequence has none of its own.
+    sequence has none of its own. ``focal_px`` / ``pose_convention`` given for a format
+    that does not use them are ignored with a warning.
     """
     fmt = detect_format(path)
+    if focal_px is not None and fmt != "mono":
+        log.warning(
+            "focal_px=%s ignored: %s is a %s sequence with its own calibration", focal_px, path, fmt
+        )
+    if pose_convention is not None and fmt != "scared":
+        log.warning(
+            "pose_convention=%s ignored: %s is not a SCARED keyframe folder", pose_convention, path
+        )
     if fmt == "stereo_folder":
         from ride_vo.datasets.stereo_folder import StereoFolderSequence
 

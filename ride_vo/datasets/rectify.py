@@ -29,7 +29,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from ride_vo.datasets.base import StereoCalibration
+from ride_vo.datasets.base import Frame, StereoCalibration
 from ride_vo.errors import InputError
 
 # iterative undistortion of points: to convergence, not OpenCV's default 5 iterations
@@ -169,6 +169,35 @@ class Rectification:
             borderValue=float("nan"),
         )
         return (looked / self._ray_z).astype(np.float32)
+
+    def rectify_frame(self, frame: Frame) -> Frame:
+        """A copy of ``frame`` with rectified ``left``/``right``/``depth_mm``.
+
+        ``T_wc`` stays the pose of the RAW left camera (see :meth:`pose_to_rectified`);
+        ``meta["rectified"] = True``. A bad frame (``not frame.ok``) is returned unchanged.
+        """
+        if not frame.ok:
+            return frame
+        left = self.rectify_left(frame.left)
+        right = None
+        if frame.right is not None and self.is_stereo:
+            right = self.rectify_right(frame.right)
+        depth = None if frame.depth_mm is None else self.rectify_depth(frame.depth_mm)
+        return Frame(
+            index=frame.index,
+            timestamp=frame.timestamp,
+            left=left,
+            right=right,
+            depth_mm=depth,
+            T_wc=None if frame.T_wc is None else frame.T_wc.copy(),
+            meta={**frame.meta, "rectified": True},
+        )
+
+    def pose_from_rectified(self, T_wc_rect: np.ndarray) -> np.ndarray:
+        """Pose of the rectified left camera (4x4 mm) -> pose of the raw left camera."""
+        T = np.eye(4)
+        T[:3, :3] = self.R1
+        return np.asarray(T_wc_rect, np.float64) @ T
 
     def pose_to_rectified(self, T_wc: np.ndarray) -> np.ndarray:
         """Raw-left camera pose ``T_wc`` (4x4 mm) -> pose of the rectified left camera."""

@@ -6,6 +6,7 @@ Layout (``ROOT/``)::
     right/*.png|jpg|...     right images, same count, paired by order
     endoscope_calibration.yaml | calibration.yaml | calibration.json   (first found)
     times.txt               optional: one timestamp (s) per frame, '#' comments ignored
+    fps.txt                 optional: frame rate (frames per second), one number
     groundtruth.txt         optional: TUM, metres, LEFT camera-to-world (quaternion xyzw)
     depth/<left stem>.tiff  optional: float32 z-depth (mm) of the raw left camera
     depth/<left stem>.png   optional: 16-bit z-depth; mm = value * scale, with scale (mm
@@ -17,9 +18,12 @@ Calibration keys and layouts: :mod:`ride_vo.datasets.calibration` (``calibration
 overrides the file). Its image size (or, without one, the principal-point check) must
 agree with the first readable left image.
 
-Timestamps (s): ``times.txt`` if present; else, when the ground-truth file's header states
-``timestamp = (frame_index-K)*S s`` and no ``fps`` is given, ``(frame_number - K) * S`` so
-that frame and ground-truth clocks agree; else ``index / fps`` (``fps`` default 25).
+Timestamps (s), first that applies: ``times.txt``; ``index / fps`` for an explicit
+``fps``; when the ground-truth file's header states ``timestamp = (frame_index-K)*S s``,
+``(frame_number - K) * S`` so that frame and ground-truth clocks agree; ``index / rate``
+with the rate stated in the folder (``fps.txt``, or ``EXTRACTION_INFO.txt``'s
+``Extraction rate: N fps``: scared_d9_640 says 5 fps, so its frame ``frame_0000n.jpg``
+is at ``(n - 1) * 0.2`` s, the pseudo-ground-truth's clock); else ``index / 25``.
 
 Ground truth: ``groundtruth.txt`` or the ``ground_truth=`` file (unit and association
 rules: :mod:`ride_vo.datasets.ground_truth`), e.g. ``scared_d9_640``'s
@@ -37,6 +41,7 @@ no readable image at all, or no/invalid calibration are ``InputError``.
 from __future__ import annotations
 
 import logging
+import re
 from pathlib import Path
 
 import numpy as np
@@ -78,6 +83,26 @@ def read_times(path: Path, n: int) -> np.ndarray:
     if n > 1 and np.any(np.diff(t) <= 0):
         raise InputError(f"{path}: timestamps are not strictly increasing")
     return t
+
+
+_rate = re.compile(r"(?:extraction\s+)?rate\s*[:=]\s*([0-9]*\.?[0-9]+)\s*fps", re.IGNORECASE)
+
+
+def read_folder_fps(root: Path) -> float | None:
+    """A frame rate stated in the folder: ``fps.txt`` (one number), else an
+    ``EXTRACTION_INFO.txt`` line ``Extraction rate: N fps`` (as scared_d9_640). None if none."""
+    p = root / "fps.txt"
+    if p.is_file():
+        try:
+            return float(p.read_text().split("#")[0].split()[0])
+        except (ValueError, IndexError):
+            raise InputError(f"{p}: not a frame rate (one number, frames per second)") from None
+    p = root / "EXTRACTION_INFO.txt"
+    if p.is_file():
+        m = _rate.search(p.read_text(errors="replace"))
+        if m:
+            return float(m.group(1))
+    return None
 
 
 def first_readable(files: list[Path]) -> tuple[int, np.ndarray]:
@@ -155,11 +180,17 @@ class StereoFolderSequence(Sequence):
             self.timestamps = (np.array(self.frame_numbers, np.float64) - k) * s
             self.timestamp_source = f"{gt_path} header: (frame_number-{k})*{s} s"
         else:
-            f = DEFAULT_FPS if fps is None else float(fps)
+            folder_fps = read_folder_fps(root) if fps is None else None
+            f = float(fps) if fps is not None else (folder_fps or DEFAULT_FPS)
             if not f > 0:
                 raise InputError(f"fps must be positive, got {fps}")
             self.timestamps = np.arange(n, dtype=np.float64) / f
-            self.timestamp_source = f"index / {f:g} fps"
+            self.timestamp_source = f"index / {f:g} fps" + (
+                " (from the folder)" if folder_fps else ""
+            )
+        self.fps = (
+            round(float(1.0 / np.median(np.diff(self.timestamps))), 6) if n > 1 else DEFAULT_FPS
+        )
         self.poses: dict[int, np.ndarray] = {}
         if self.gt is not None:
             if self.gt.has_frame_rule:
