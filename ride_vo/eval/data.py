@@ -1,60 +1,54 @@
-"""Input data of the experiments: a sequence folder opened for evaluation.
+"""Input data of the experiments: a sequence opened for evaluation.
 
-:func:`open_eval_sequence` gives frames by their *frame number* (the last integer in the
-left image's file name, ``frame_00101.jpg`` -> 101; else position + 1), the raw stereo
-calibration and, where known, ground-truth ``T_wc`` poses (mm) from the sequence itself or
-from a TUM file (``gt_path``) associated by the header's frame rule or by timestamp.
-It uses the project's reader (:func:`ride_vo.datasets.open_sequence`) when present and
-falls back to a plain stereo folder (``left/``, ``right/``, a calibration file).
+:func:`open_eval_sequence` wraps :func:`ride_vo.datasets.open_sequence` and names frames by
+their *frame number* (the reader's ``frame_numbers`` — the last integer in the left image's
+file name, ``frame_00101.jpg`` -> 101 — else position + 1). Ground-truth poses ``T_wc``
+(mm) come from the sequence itself or from a TUM file (``gt_path``), which the reader
+associates by the header's frame rule or by timestamp.
 """
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from ride_vo.datasets.base import StereoCalibration
+from ride_vo.datasets.base import Sequence, StereoCalibration
 from ride_vo.errors import InputError
 
-log = logging.getLogger(__name__)
+
+def _gray(img: np.ndarray | None) -> np.ndarray | None:
+    if img is None or img.ndim == 2:
+        return img
+    return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
 
 
 @dataclass
 class EvalSequence:
-    """Frames by number: ``left(n)``/``right(n)`` uint8 images, ``poses[n]`` T_wc mm."""
+    """Frames by number: ``left(n)``/``right(n)`` uint8 grayscale, ``poses[n]`` T_wc mm."""
 
     path: Path
+    seq: Sequence
     numbers: list[int]
-    calibration: StereoCalibration
     poses: dict[int, np.ndarray] = field(default_factory=dict)
-    _left: dict[int, object] = field(default_factory=dict, repr=False)
-    _right: dict[int, object] = field(default_factory=dict, repr=False)
-    _seq: object = None
+
+    @property
+    def calibration(self) -> StereoCalibration:
+        return self.seq.calibration
+
+    def frame(self, n: int):
+        f = self.seq[self.numbers.index(n)]
+        if f.left is None:
+            raise InputError(f"{self.path}: frame {n} unreadable: {f.meta.get('error')}")
+        return f
 
     def left(self, n: int) -> np.ndarray:
-        return self._read(self._left, n, "left")
+        return _gray(self.frame(n).left)
 
     def right(self, n: int) -> np.ndarray | None:
-        return self._read(self._right, n, "right")
-
-    def _read(self, table: dict, n: int, side: str):
-        src = table.get(n)
-        if src is None and self._seq is not None:
-            f = self._seq[self.numbers.index(n)]
-            return f.left if side == "left" else f.right
-        if src is None:
-            return None
-        import cv2
-
-        from ride_vo.datasets.images import read_image
-
-        img, err = read_image(src, cv2.IMREAD_GRAYSCALE)
-        if img is None:
-            raise InputError(err)
-        return img
+        return _gray(self.frame(n).right)
 
 
 def parse_range(text: str | None, numbers: list[int]) -> list[int]:
@@ -62,82 +56,45 @@ def parse_range(text: str | None, numbers: list[int]) -> list[int]:
     if not text:
         return list(numbers)
     want: set[int] = set()
-    for part in text.split(","):
-        part = part.strip()
-        if "-" in part:
-            a, b = part.split("-", 1)
-            want.update(range(int(a), int(b) + 1))
-        elif part:
-            want.add(int(part))
+    try:
+        for part in text.split(","):
+            part = part.strip()
+            if "-" in part:
+                a, b = part.split("-", 1)
+                want.update(range(int(a), int(b) + 1))
+            elif part:
+                want.add(int(part))
+    except ValueError:
+        raise InputError(f"--frames {text!r}: expected ranges like 101-191 or 1,5,9") from None
     out = [n for n in numbers if n in want]
     if not out:
         raise InputError(f"--frames {text}: no such frames (have {numbers[0]}..{numbers[-1]})")
     return out
 
 
+def spread(numbers: list[int], k: int) -> list[int]:
+    """``k`` frame numbers equally spaced over ``numbers`` (all if k >= len)."""
+    if k >= len(numbers):
+        return list(numbers)
+    idx = np.rint(np.linspace(0, len(numbers) - 1, k)).astype(int)
+    return [numbers[i] for i in idx]
+
+
 def open_eval_sequence(path: str | Path, gt_path: str | Path | None = None) -> EvalSequence:
     """Open a sequence folder for evaluation (see the module docstring)."""
+    from ride_vo.datasets import open_sequence
+
     path = Path(path)
-    if not path.exists():
-        raise InputError(f"{path}: no such sequence folder")
-    seq = _stereo_folder(path)
-    if seq is None:
-        seq = _project_reader(path)
-    if gt_path is not None:
-        seq.poses = _poses_from_file(Path(gt_path), seq)
-    return seq
-
-
-def _stereo_folder(path: Path) -> EvalSequence | None:
-    from ride_vo.datasets.calibration import find_calibration, read_calibration
-    from ride_vo.datasets.images import frame_number, list_images
-
-    if not (path / "left").is_dir():
-        return None
-    calib_file = find_calibration(path)
-    if calib_file is None:
-        raise InputError(f"{path}: stereo folder without a calibration file")
-    calib = read_calibration(calib_file)
-    lefts = list_images(path / "left")
-    if not lefts:
-        raise InputError(f"{path / 'left'}: no images")
-    rights = {p.name: p for p in list_images(path / "right")} if (path / "right").is_dir() else {}
-    nums, left, right = [], {}, {}
-    for k, p in enumerate(lefts):
-        n = frame_number(p)
-        n = k + 1 if n is None else n
-        nums.append(n)
-        left[n] = p
-        if p.name in rights:
-            right[n] = rights[p.name]
-    return EvalSequence(path, nums, calib, {}, left, right)
-
-
-def _project_reader(path: Path) -> EvalSequence:
-    try:
-        from ride_vo.datasets import open_sequence
-    except ImportError:
-        raise InputError(f"{path}: not a stereo folder (left/, right/, calibration)") from None
-    seq = open_sequence(str(path))
-    nums = list(range(1, len(seq) + 1))
-    poses = {}
-    for k in range(len(seq)):
-        f = seq[k]
-        if f.T_wc is not None:
-            poses[k + 1] = np.asarray(f.T_wc, np.float64)
-    return EvalSequence(path, nums, seq.calibration, poses, _seq=seq)
-
-
-def _poses_from_file(gt_path: Path, seq: EvalSequence) -> dict[int, np.ndarray]:
-    from ride_vo.datasets.ground_truth import read_ground_truth
-
-    gt = read_ground_truth(gt_path)
-    if gt.has_frame_rule:
-        lookup = {int(n): T for n, T in zip(gt.frame_numbers(), gt.T_wc)}
-        poses = {n: lookup[n] for n in seq.numbers if n in lookup}
-    else:  # row k <-> k-th frame
-        log.warning("%s: no frame rule in the header; rows taken in frame order", gt_path)
-        poses = {n: T for n, T in zip(seq.numbers, gt.T_wc)}
-    if not poses:
-        raise InputError(f"{gt_path}: matches none of the frames of {seq.path}")
-    return poses
+    seq = open_sequence(path, ground_truth=gt_path)
+    numbers = getattr(seq, "frame_numbers", None)
+    numbers = [int(n) for n in numbers] if numbers is not None else list(range(1, len(seq) + 1))
+    poses: dict[int, np.ndarray] = {}
+    by_index = getattr(seq, "poses", None)
+    if isinstance(by_index, dict):
+        poses = {numbers[i]: np.asarray(T, np.float64) for i, T in by_index.items()}
+    elif seq.has_ground_truth:
+        for i in range(len(seq)):
+            T = seq[i].T_wc
+            if T is not None:
+                poses[numbers[i]] = np.asarray(T, np.float64)
+    return EvalSequence(path, seq, numbers, poses)

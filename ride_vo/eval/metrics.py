@@ -193,7 +193,17 @@ def trajectory_errors(
     est_aligned = copy.deepcopy(est_a)
     scale = 1.0
     if align:
-        _, _, scale = est_aligned.align(gt_a, correct_scale=correct_scale)
+        from evo.core.geometry import GeometryException
+
+        try:
+            _, _, scale = est_aligned.align(gt_a, correct_scale=correct_scale)
+        except GeometryException as e:
+            from ride_vo.errors import InputError
+
+            raise InputError(
+                f"cannot align the trajectories ({e}): positions are degenerate "
+                "(too few or collinear); try --align none"
+            ) from None
     ape = metrics.APE(metrics.PoseRelation.translation_part)
     ape.process_data((gt_a, est_aligned))
     ate = {k: float(v) * 1e3 for k, v in ape.get_all_statistics().items()}

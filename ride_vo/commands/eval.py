@@ -1,0 +1,472 @@
+"""``ride-vo eval``: the paper's experiments and trajectory accuracy (thin layer over
+:mod:`ride_vo.eval`). Each action writes ``results.md``, ``results.json`` and PNG plots into
+its output folder (default ``runs/eval/<action>/``).
+
+- ``eval rotation IMAGES...``: MMA under in-plane rotation (images, or a sequence folder
+  with ``--frames``/``--count``).
+- ``eval pose DATA``: relative-pose AUC on stereo pairs (truth = calibration), temporal
+  pairs with ground-truth poses (frame gaps) and rolled second images.
+- ``eval tracking DATA``: SuPeR's tissue-tracking protocol (``--synthetic`` writes and
+  evaluates a generated deforming sequence).
+- ``eval traj EST GT``: ATE / RPE with evo, plots of both trajectories.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import platform
+import sys
+import time
+from pathlib import Path
+
+HELP = "the paper's experiments (rotation MMA, relative pose AUC, tissue tracking) and trajectory ATE/RPE"
+
+log = logging.getLogger("ride_vo.eval")
+
+
+def _methods_args(p: argparse.ArgumentParser, features: list[str], matchers: list[str]) -> None:
+    p.add_argument(
+        "--features",
+        nargs="+",
+        default=features,
+        metavar="NAME",
+        help="extractors (sift orb akaze ride ride-l ride-t silk), or NAME:MATCHER; "
+        f"default: {' '.join(features)}",
+    )
+    p.add_argument(
+        "--matchers",
+        nargs="+",
+        default=matchers,
+        metavar="M",
+        help=f"matchers for every extractor: mnn, ratio, dual_softmax (default: {' '.join(matchers)}); "
+        "dual_softmax is skipped for binary descriptors (orb, akaze)",
+    )
+    p.add_argument(
+        "--sift-ratio", action="store_true", help="also evaluate SIFT with the ratio test"
+    )
+    p.add_argument(
+        "--max-keypoints", type=int, default=10000, help="top-k keypoints (default 10000)"
+    )
+    p.add_argument("-o", "--out", help="output folder (default runs/eval/<action>/)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="eval_action", metavar="ACTION")
+    sub.required = True
+
+    p = sub.add_parser("rotation", help="matching accuracy under in-plane rotation (MMA)")
+    p.add_argument("inputs", nargs="+", help="image files, or one sequence folder")
+    p.add_argument("--frames", help="frame numbers of a sequence folder, e.g. 101-191")
+    p.add_argument("--count", type=int, default=10, help="frames spread over --frames (default 10)")
+    p.add_argument(
+        "--angle-step", type=float, default=10.0, help="degrees between targets (default 10)"
+    )
+    p.add_argument(
+        "--eps", type=float, nargs="+", default=[3.0, 5.0, 10.0], help="MMA thresholds, px"
+    )
+    _methods_args(p, ["sift", "orb", "akaze"], ["mnn"])
+
+    p = sub.add_parser("pose", help="relative pose AUC (stereo, temporal and rolled pairs)")
+    p.add_argument("data", help="sequence folder (stereo folder, SCARED keyframe, generated)")
+    p.add_argument(
+        "--pairs",
+        choices=["stereo", "temporal"],
+        default="stereo",
+        help="stereo: left/right of each frame (truth = calibration); temporal: "
+        "left frames --gaps apart (truth = ground-truth poses)",
+    )
+    p.add_argument("--frames", help="frame numbers, e.g. 101-191 (default all)")
+    p.add_argument("--gt", help="TUM ground-truth file (default: the sequence's own)")
+    p.add_argument("--gaps", type=int, nargs="+", default=[1, 3, 6], help="temporal frame gaps")
+    p.add_argument("--step", type=int, default=1, help="use every STEP-th start frame")
+    p.add_argument(
+        "--rolls",
+        type=float,
+        nargs="+",
+        default=[0.0],
+        help="roll the second image by these degrees (e.g. 0 45 90 135 180)",
+    )
+    p.add_argument(
+        "--thresholds", type=float, nargs="+", default=[5.0, 10.0, 20.0], help="AUC thresholds, deg"
+    )
+    p.add_argument(
+        "--ransac-px", type=float, default=1.0, help="MAGSAC++ threshold, px (default 1)"
+    )
+    _methods_args(p, ["sift", "orb", "akaze"], ["mnn"])
+
+    p = sub.add_parser("tracking", help="SuPeR tissue tracking (error / image height)")
+    p.add_argument("data", nargs="?", help="SuPeR folder (rgb/{:06d}-left.png + labels pickle)")
+    p.add_argument("--labels", help="labels pickle (default: the *.pkl in DATA)")
+    p.add_argument("--no-gms", action="store_true", help="no GMS filter after matching")
+    p.add_argument(
+        "--synthetic",
+        metavar="DIR",
+        help="write a generated deforming sequence in SuPeR's layout to DIR and evaluate it",
+    )
+    p.add_argument(
+        "--synthetic-frames", type=int, default=521, help="frames of --synthetic (default 521)"
+    )
+    p.add_argument(
+        "--synthetic-size", default="640x480", help="WxH of --synthetic (default 640x480)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of --synthetic")
+    _methods_args(p, ["sift", "orb"], ["mnn"])
+
+    p = sub.add_parser("traj", help="ATE / RPE of a trajectory against ground truth")
+    p.add_argument("est", help="estimate: TUM file (metres) or a `ride-vo run` output folder")
+    p.add_argument("gt", help="ground truth: TUM file or a sequence folder with ground truth")
+    p.add_argument(
+        "--align",
+        choices=["se3", "sim3", "none"],
+        default="se3",
+        help="se3 (stereo/metric, default), sim3 (monocular), none",
+    )
+    p.add_argument(
+        "--max-diff", type=float, default=0.01, help="timestamp association tolerance, s"
+    )
+    p.add_argument("--rpe-delta", type=int, default=1, help="RPE step, frames (default 1)")
+    p.add_argument("-o", "--out", help="output folder (default runs/eval/traj/)")
+
+
+def main(args: argparse.Namespace) -> int:
+    out = Path(args.out) if getattr(args, "out", None) else Path("runs") / "eval" / args.eval_action
+    out.mkdir(parents=True, exist_ok=True)
+    action = {"rotation": _rotation, "pose": _pose, "tracking": _tracking, "traj": _traj}
+    t0 = time.time()
+    text = action[args.eval_action](args, out)
+    print(text)
+    print(
+        f"ride-vo eval {args.eval_action}: wrote {out}/results.md, results.json and plots "
+        f"in {time.time() - t0:.0f} s"
+    )
+    return 0
+
+
+# ---- helpers ----------------------------------------------------------------------------
+
+
+def _command_line() -> str:
+    prog = Path(sys.argv[0]).name if sys.argv else ""
+    if prog in ("ride-vo", "__main__.py") and sys.argv[1:2] == ["eval"]:
+        return "ride-vo " + " ".join(sys.argv[1:])
+    return "ride-vo eval (called from Python)"
+
+
+def _machine() -> str:
+    import os
+
+    return f"{platform.machine()}, {os.cpu_count()} CPU cores, {platform.system()} (CPU only)"
+
+
+def _methods(args):
+    from ride_vo.errors import InputError
+    from ride_vo.eval.methods import expand_methods
+
+    if args.max_keypoints < 1:
+        raise InputError(f"--max-keypoints {args.max_keypoints}: must be >= 1")
+    ms = expand_methods(
+        args.features, args.matchers, args.sift_ratio, max_keypoints=args.max_keypoints
+    )
+    for m in ms:  # fail early and clearly (missing model file, unknown name)
+        m.extractor()
+    return ms
+
+
+def _bar(total: int, quiet: bool, desc: str):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, disable=quiet, unit="pair", file=sys.stderr)
+
+
+def _header(title: str, extra: list[str] | None = None) -> str:
+    lines = [
+        f"# {title}",
+        "",
+        f"- command: `{_command_line()}`",
+        f"- machine: {_machine()}",
+        f"- date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}",
+    ]
+    lines += [f"- {e}" for e in extra or []]
+    return "\n".join(lines) + "\n\n"
+
+
+def _finish(out: Path, md: str, payload: dict) -> str:
+    from ride_vo.eval.report import write_json
+
+    (out / "results.md").write_text(md)
+    write_json(out / "results.json", payload)
+    return md
+
+
+# ---- rotation ---------------------------------------------------------------------------
+
+
+def _rotation(args, out: Path) -> str:
+    import numpy as np
+
+    from ride_vo.errors import InputError
+    from ride_vo.eval.report import md_table, plot_rotation_curve
+    from ride_vo.eval.rotation import rotation_benchmark
+
+    images = _rotation_images(args)
+    if args.angle_step <= 0:
+        raise InputError(f"--angle-step {args.angle_step}: must be positive")
+    angles = list(np.arange(0.0, 360.0 - 1e-9, args.angle_step))
+    methods = _methods(args)
+    with _bar(len(methods) * len(images) * len(angles), args.quiet, "rotation") as bar:
+        res = rotation_benchmark(images, methods, angles, args.eps, progress=bar.update)
+    eps = [float(e) for e in args.eps]
+    rows = [
+        [k]
+        + [v["mma"][e] for e in eps]
+        + [f"{v['mean_keypoints']:.0f}", f"{v['mean_matches']:.0f}"]
+        for k, v in res.items()
+    ]
+    md = _header(
+        "Matching under in-plane rotation (MMA)",
+        [
+            f"{len(images)} source images x {len(angles)} angles (0..{angles[-1]:g} deg)",
+            "images: " + ", ".join(n for n, _ in images),
+        ],
+    )
+    md += md_table(["method"] + [f"MMA@{e:g}px" for e in eps] + ["keypoints", "matches"], rows)
+    plot_rotation_curve(res, out / "mma_per_angle.png", eps=eps[0])
+    md += f"\n![MMA@{eps[0]:g} per angle](mma_per_angle.png)\n"
+    payload = {
+        "experiment": "rotation",
+        "angles": angles,
+        "eps": eps,
+        "images": [n for n, _ in images],
+        "results": res,
+    }
+    return _finish(out, md, payload)
+
+
+def _rotation_images(args) -> list:
+    import cv2
+
+    from ride_vo.datasets.images import read_image
+    from ride_vo.errors import InputError
+
+    ins = [Path(p) for p in args.inputs]
+    if len(ins) == 1 and ins[0].is_dir():
+        from ride_vo.eval.data import open_eval_sequence, parse_range, spread
+
+        seq = open_eval_sequence(ins[0])
+        nums = spread(parse_range(args.frames, seq.numbers), args.count)
+        return [(f"{ins[0].name}#{n}", seq.left(n)) for n in nums]
+    images = []
+    for p in ins:
+        img, err = read_image(p, cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise InputError(err)
+        images.append((p.name, img))
+    return images
+
+
+# ---- pose -------------------------------------------------------------------------------
+
+
+def _pose(args, out: Path) -> str:
+    from ride_vo.datasets.base import Frame
+    from ride_vo.errors import InputError
+    from ride_vo.eval.data import open_eval_sequence, parse_range
+    from ride_vo.eval.pose import pose_benchmark, rolled_pair, stereo_pairs, temporal_pairs
+    from ride_vo.eval.report import md_table, plot_pose_cdf, plot_pose_groups
+
+    seq = open_eval_sequence(args.data, args.gt)
+    nums = parse_range(args.frames, seq.numbers)
+    calib = seq.calibration
+    if args.pairs == "stereo":
+        if not calib.is_stereo:
+            raise InputError(f"{args.data}: stereo pairs need a stereo calibration")
+        frames = (Frame(n, 0.0, seq.left(n), seq.right(n)) for n in nums)
+        pairs = stereo_pairs(frames, calib)
+        truth = "stereo calibration (left -> right)"
+    else:
+        if not seq.poses:
+            raise InputError(f"{args.data}: temporal pairs need ground-truth poses (--gt FILE)")
+        if any(g < 1 for g in args.gaps):
+            raise InputError("--gaps: must be >= 1")
+        imgs = [seq.left(n) for n in nums]
+        pairs = temporal_pairs(
+            imgs,
+            [seq.poses.get(n) for n in nums],
+            calib.K_left,
+            calib.D_left,
+            gaps=args.gaps,
+            names=[str(n) for n in nums],
+            step=max(1, args.step),
+        )
+        truth = f"ground-truth poses ({args.gt or 'the sequence'})"
+    if not pairs:
+        raise InputError(f"{args.data}: no pairs in frames {args.frames or 'all'}")
+    rolls = [float(r) for r in args.rolls]
+    if rolls != [0.0]:
+        pairs = [rolled_pair(p, r) for p in pairs for r in rolls]
+    methods = _methods(args)
+
+    def group(p):
+        parts = []
+        if "gap" in p.meta:
+            parts.append(f"gap {p.meta['gap']}")
+        if "roll" in p.meta:
+            parts.append(f"roll {p.meta['roll']:g}")
+        return ", ".join(parts) or "all"
+
+    with _bar(len(methods) * len(pairs), args.quiet, "pose") as bar:
+        res = pose_benchmark(
+            pairs,
+            methods,
+            args.thresholds,
+            group=group,
+            progress=bar.update,
+            threshold_px=args.ransac_px,
+        )
+    th = [float(t) for t in args.thresholds]
+    heads = ["method"] + [f"AUC@{t:g}" for t in th] + ["detected", "matched", "failures", "pairs"]
+
+    def row(name, r):
+        return (
+            [name]
+            + [r["auc"][t] for t in th]
+            + [f"{r['mean_detected']:.0f}", f"{r['mean_matched']:.0f}", r["failures"], r["n_pairs"]]
+        )
+
+    md = _header(
+        f"Relative pose ({args.pairs} pairs)",
+        [
+            f"data: {args.data}, frames {nums[0]}..{nums[-1]} ({len(nums)} frames)",
+            f"truth: {truth}",
+            "pose: essential matrix, OpenCV MAGSAC++ "
+            f"({args.ransac_px:g} px), error = max(rotation, translation direction)",
+            "AUC as a fraction of 1 (the paper's Table I prints percent)",
+        ],
+    )
+    md += md_table(heads, [row(k, v) for k, v in res.items()])
+    groups = list(next(iter(res.values()))["groups"])
+    if len(groups) > 1:
+        md += "\n## Per group\n\n"
+        md += md_table(
+            ["method", "group"] + heads[1:],
+            [[k, g] + row(k, v["groups"][g])[1:] for k, v in res.items() for g in groups],
+        )
+        plot_pose_groups(res, out / "auc_per_group.png", "pair group", thr=th[min(1, len(th) - 1)])
+        md += "\n![AUC per group](auc_per_group.png)\n"
+    plot_pose_cdf(res, out / "pose_error_cdf.png", max_deg=max(th))
+    md += "\n![pose error CDF](pose_error_cdf.png)\n"
+    payload = {
+        "experiment": "pose",
+        "pairs": args.pairs,
+        "data": str(args.data),
+        "frames": nums,
+        "thresholds": th,
+        "results": res,
+    }
+    return _finish(out, md, payload)
+
+
+# ---- tracking ---------------------------------------------------------------------------
+
+
+def _tracking(args, out: Path) -> str:
+    import cv2
+
+    from ride_vo.datasets.images import read_image
+    from ride_vo.errors import InputError
+    from ride_vo.eval import tracking as T
+    from ride_vo.eval.report import md_table, plot_tracking
+
+    if args.synthetic:
+        try:
+            w, h = (int(v) for v in args.synthetic_size.lower().split("x"))
+        except ValueError:
+            raise InputError(f"--synthetic-size {args.synthetic_size!r}: want WxH") from None
+        if args.synthetic_frames < 21:
+            raise InputError("--synthetic-frames: need at least 21 (two labelled frames)")
+        T.write_deforming_sequence(
+            args.synthetic, size=(w, h), n_frames=args.synthetic_frames, seed=args.seed
+        )
+        data = Path(args.synthetic)
+    elif args.data:
+        data = Path(args.data)
+    else:
+        raise InputError("eval tracking: give a SuPeR folder DATA or --synthetic DIR")
+    labels = T.read_labels(args.labels or T.find_labels(data))
+
+    def frames(key):
+        img, err = read_image(T.frame_path(data, key), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise InputError(err)
+        return img
+
+    methods = _methods(args)
+    with _bar(len(methods) * (len(labels) - 1), args.quiet, "tracking") as bar:
+        res = T.tracking_benchmark(
+            frames, labels, methods, gms=not args.no_gms, progress=bar.update
+        )
+    md = _header(
+        "Tissue tracking (SuPeR protocol)",
+        [
+            f"data: {data}" + (" (generated deforming sequence)" if args.synthetic else ""),
+            f"{len(labels)} labelled frames, reference {next(iter(labels))}, "
+            f"{len(next(iter(labels.values())))} points",
+            f"matches {'GMS-filtered' if not args.no_gms else 'unfiltered'}; error = "
+            "distance / image height",
+        ],
+    )
+    md += md_table(
+        ["method", "mean error / height", "worst point", "matches"],
+        [
+            [
+                k,
+                v["mean_error"] if v["mean_error"] is not None else float("nan"),
+                float(max(v["per_point"])),
+                f"{v['mean_matches']:.0f}",
+            ]
+            for k, v in res.items()
+        ],
+    )
+    plot_tracking(res, out / "tracking_per_point.png")
+    md += "\n![per-point error](tracking_per_point.png)\n"
+    payload = {"experiment": "tracking", "data": str(data), "results": res}
+    return _finish(out, md, payload)
+
+
+# ---- trajectories -----------------------------------------------------------------------
+
+
+def _traj(args, out: Path) -> str:
+    from ride_vo.eval.report import md_table
+    from ride_vo.eval.traj import evaluate_trajectory, load_trajectory, plot_trajectories
+
+    est = load_trajectory(args.est)
+    gt = load_trajectory(args.gt)
+    r = evaluate_trajectory(est, gt, args.align, args.max_diff, args.rpe_delta)
+    plot_trajectories(r, out / "trajectory.png", title=Path(args.est).name)
+    md = _header(
+        "Trajectory accuracy",
+        [
+            f"estimate: {est.source}",
+            f"ground truth: {gt.source}",
+            f"alignment: {r['align']} (scale {r['scale']:.4f})",
+            f"{r['n_poses']} associated poses (within {args.max_diff} s)",
+        ],
+    )
+    rows = [["ATE (mm)"] + [r["ate_mm"][k] for k in ("rmse", "mean", "median", "max")]]
+    if "rpe_trans_mm" in r:
+        rows.append(
+            [f"RPE trans (mm / {r['rpe_delta_frames']} frames)"]
+            + [r["rpe_trans_mm"][k] for k in ("rmse", "mean", "median", "max")]
+        )
+        rows.append(
+            [f"RPE rot (deg / {r['rpe_delta_frames']} frames)"]
+            + [r["rpe_rot_deg"][k] for k in ("rmse", "mean", "median", "max")]
+        )
+    md += md_table(["metric", "rmse", "mean", "median", "max"], rows)
+    md += "\n![trajectories](trajectory.png)\n"
+    payload = {k: v for k, v in r.items() if k not in ("gt_mm", "aligned_est_mm", "stamps")}
+    payload.update({"experiment": "traj", "est": est.source, "gt": gt.source})
+    return _finish(out, md, payload)

@@ -1,0 +1,137 @@
+"""Markdown tables, JSON and PNG plots of the experiments' results (matplotlib, Agg)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def jsonable(x: Any) -> Any:
+    """Plain JSON types; non-finite floats become null."""
+    if isinstance(x, dict):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return jsonable(x.tolist())
+    if isinstance(x, np.integer | bool | np.bool_):
+        return int(x) if not isinstance(x, bool | np.bool_) else bool(x)
+    if isinstance(x, np.floating | float):
+        v = float(x)
+        return v if np.isfinite(v) else None
+    return x
+
+
+def write_json(path: str | Path, obj: Any) -> None:
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(jsonable(obj), indent=1) + "\n")
+    tmp.replace(path)
+
+
+def md_table(headers: list[str], rows: list[list[Any]]) -> str:
+    """A GitHub Markdown table; floats with 3 decimals."""
+
+    def cell(v: Any) -> str:
+        if isinstance(v, float | np.floating):
+            return "-" if not np.isfinite(v) else f"{v:.3f}"
+        return str(v)
+
+    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+    lines += ["| " + " | ".join(cell(v) for v in r) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_rotation_curve(results: dict, path: str | Path, eps: float = 3.0) -> None:
+    """MMA at ``eps`` px per rotation angle, one line per method."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for label, r in results.items():
+        angles = sorted(r["per_angle"])
+        ax.plot(
+            angles, [r["per_angle"][a].get(eps, np.nan) for a in angles], "o-", ms=3, label=label
+        )
+    ax.set_xlabel("rotation (degrees)")
+    ax.set_ylabel(f"MMA @ {eps:g} px")
+    ax.set_ylim(0, 1.02)
+    ax.set_xticks(range(0, 361, 45))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_pose_groups(results: dict, path: str | Path, xlabel: str, thr: float = 10.0) -> None:
+    """AUC at ``thr`` degrees per group (roll angle / frame gap), one line per method."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for label, r in results.items():
+        gs = list(r["groups"])
+        ax.plot(range(len(gs)), [r["groups"][g]["auc"][thr] for g in gs], "o-", label=label)
+        ax.set_xticks(range(len(gs)), [str(g) for g in gs])
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(f"pose AUC @ {thr:g} deg")
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_pose_cdf(results: dict, path: str | Path, max_deg: float = 20.0) -> None:
+    """Cumulative fraction of pairs under each pose error (failures never arrive)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for label, r in results.items():
+        e = np.sort([p["error_deg"] for p in r["pairs"]])
+        n = len(e)
+        e = np.where(np.isfinite(e), e, np.inf)
+        x = np.concatenate([[0], e[e <= max_deg], [max_deg]])
+        y = np.concatenate(
+            [[0], np.arange(1, (e <= max_deg).sum() + 1) / n, [(e <= max_deg).sum() / n]]
+        )
+        ax.step(x, y, where="post", label=label)
+    ax.set_xlabel("pose error (degrees)")
+    ax.set_ylabel("fraction of pairs")
+    ax.set_xlim(0, max_deg)
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_tracking(results: dict, path: str | Path) -> None:
+    """Per-point mean error / image height, grouped bars per method."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(10, 4.5))
+    labels = list(results)
+    n = len(labels)
+    for k, label in enumerate(labels):
+        pp = np.asarray(results[label]["per_point"], float)
+        x = np.arange(len(pp)) + (k - (n - 1) / 2) * 0.8 / max(n, 1)
+        ax.bar(
+            x, pp, width=0.8 / max(n, 1), label=f"{label} (mean {results[label]['mean_error']:.4f})"
+        )
+    ax.set_xlabel("tracked point")
+    ax.set_ylabel("mean error / image height")
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

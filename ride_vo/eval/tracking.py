@@ -1,0 +1,291 @@
+"""Surgical tissue tracking, SuPeR's protocol (the paper's Fig. 5, after ReTRo).
+
+SuPeR layout: ``rgb/{:06d}-left.png`` frames and a pickled dict of labels mapping
+``'000010'`` ... ``'000520'`` (every 10th frame) to (20, 3) homogeneous pixel coordinates
+``(x, y, 1)``; a label with x <= 0 or y <= 0 (or w == 0) is missing. The pickle may hold
+that dict directly or under the key ``'gt'``.
+
+Protocol: each labelled frame is matched against the first labelled frame; every tracked
+point of the first frame takes the mean motion of its 4 nearest matched keypoints (nearest
+in the first frame); the error is the distance to the label divided by the image height.
+Reported: the mean per point over frames and the mean over all (point, frame) errors.
+Matches are GMS-filtered after matching, as the paper does after dual-softmax.
+
+:func:`write_deforming_sequence` writes a SuPeR-layout sequence with exactly known tracked
+points: a textured image under a smooth, time-varying deformation (2D), so the protocol
+can be run without SuPeR's frames.
+"""
+
+from __future__ import annotations
+
+import pickle
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ride_vo.errors import InputError
+
+N_NEIGHBOURS = 4
+
+
+# ---- SuPeR layout -----------------------------------------------------------------------
+
+
+def frame_path(folder: str | Path, key: str | int) -> Path:
+    """``<folder>/rgb/{:06d}-left.png`` of a label key (``'000010'`` or 10)."""
+    return Path(folder) / "rgb" / f"{int(key):06d}-left.png"
+
+
+def find_labels(folder: str | Path) -> Path:
+    """The labels pickle of a SuPeR folder: the one ``*.pkl``/``*.pickle`` file in it."""
+    folder = Path(folder)
+    cands = sorted(list(folder.glob("*.pkl")) + list(folder.glob("*.pickle")))
+    if not cands:
+        raise InputError(f"{folder}: no labels file (*.pkl) in the SuPeR folder")
+    if len(cands) > 1:
+        names = [c.name for c in cands]
+        gt = [c for c in cands if c.stem.lower() in ("gt", "labels", "label")]
+        if len(gt) != 1:
+            raise InputError(f"{folder}: several label files {names}; pass --labels")
+        return gt[0]
+    return cands[0]
+
+
+def read_labels(path: str | Path) -> dict[str, np.ndarray]:
+    """Label dict ``{'000010': (20, 3) float64, ...}`` sorted by key."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as fh:
+            obj = pickle.load(fh)
+    except FileNotFoundError:
+        raise InputError(f"{path}: labels file not found") from None
+    except Exception as e:  # noqa: BLE001 - any unpickling problem is bad input
+        raise InputError(f"{path}: not a readable pickle ({type(e).__name__}: {e})") from None
+    if isinstance(obj, dict) and "gt" in obj and isinstance(obj["gt"], dict):
+        obj = obj["gt"]
+    if not isinstance(obj, dict) or not obj:
+        raise InputError(f"{path}: expected a dict of frame -> (N, 3) labels")
+    out = {}
+    for k in sorted(obj, key=lambda s: int(s)):
+        a = np.asarray(obj[k], np.float64)
+        if a.ndim != 2 or a.shape[1] not in (2, 3):
+            raise InputError(f"{path}: labels of frame {k!r} have shape {a.shape}, want (N, 3)")
+        out[str(k)] = a
+    return out
+
+
+def labels_xy(h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Homogeneous (N, 3) labels -> ((N, 2) pixels, (N,) valid mask)."""
+    h = np.asarray(h, np.float64)
+    if h.shape[1] == 2:
+        xy, w = h, np.ones(len(h))
+    else:
+        w = h[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xy = h[:, :2] / np.where(w == 0, np.nan, w)[:, None]
+    valid = np.all(np.isfinite(xy), 1) & (xy[:, 0] > 0) & (xy[:, 1] > 0) & (w != 0)
+    return np.where(valid[:, None], xy, np.nan), valid
+
+
+def write_super_layout(
+    folder: str | Path, frames: Sequence[np.ndarray], labels: dict[int, np.ndarray]
+) -> Path:
+    """Write frames as ``rgb/{:06d}-left.png`` (frame i -> index i) and the labels
+    ``{frame index: (N, 2) pixels}`` as ``labels.pkl`` (dict ``'%06d'`` -> (N, 3))."""
+    folder = Path(folder)
+    (folder / "rgb").mkdir(parents=True, exist_ok=True)
+    for i, img in enumerate(frames):
+        if not cv2.imwrite(str(frame_path(folder, i)), img):
+            raise InputError(f"{frame_path(folder, i)}: cannot write image")
+    gt = {
+        f"{int(k):06d}": np.c_[np.asarray(v, np.float64), np.ones(len(v))]
+        for k, v in sorted(labels.items())
+    }
+    with open(folder / "labels.pkl", "wb") as fh:
+        pickle.dump(gt, fh)
+    return folder
+
+
+# ---- the protocol -----------------------------------------------------------------------
+
+
+def move_points(
+    points: np.ndarray, kp_ref: np.ndarray, kp_cur: np.ndarray, k: int = N_NEIGHBOURS
+) -> np.ndarray:
+    """Move each point by the mean motion of its ``k`` nearest matched reference keypoints.
+
+    ``kp_ref[i] <-> kp_cur[i]`` are matches (pixels); returns (N, 2), NaN without matches.
+    """
+    points = np.asarray(points, np.float64).reshape(-1, 2)
+    kp_ref = np.asarray(kp_ref, np.float64).reshape(-1, 2)
+    kp_cur = np.asarray(kp_cur, np.float64).reshape(-1, 2)
+    if len(kp_ref) == 0:
+        return np.full_like(points, np.nan)
+    from scipy.spatial import cKDTree
+
+    k = min(k, len(kp_ref))
+    ok = np.all(np.isfinite(points), 1)
+    out = np.full_like(points, np.nan)
+    _, idx = cKDTree(kp_ref).query(points[ok], k=k)
+    idx = np.asarray(idx).reshape(ok.sum(), k)
+    motion = (kp_cur - kp_ref)[idx].mean(1)
+    out[ok] = points[ok] + motion
+    return out
+
+
+def tracking_benchmark(
+    frames: Callable[[str], np.ndarray],
+    labels: dict[str, np.ndarray],
+    methods: Sequence,
+    gms: bool = True,
+    progress: Callable[[int], None] | None = None,
+) -> dict:
+    """Run SuPeR's protocol for every method.
+
+    ``frames(key) -> uint8 image`` of a label key; ``labels`` from :func:`read_labels`.
+    Returns ``{label: {"mean_error": .., "per_point": [...], "per_frame": {key: ..},
+    "mean_matches": ..}}``; errors are pixel distances divided by the image height.
+    """
+    keys = list(labels)
+    if len(keys) < 2:
+        raise InputError("tracking needs at least two labelled frames")
+    ref_key = keys[0]
+    ref_img = frames(ref_key)
+    height = ref_img.shape[0]
+    ref_pts, ref_ok = labels_xy(labels[ref_key])
+    out = {}
+    for m in methods:
+        f0 = m.extract(ref_img)
+        errors = np.full((len(keys) - 1, len(ref_pts)), np.nan)
+        n_matches = []
+        for r, key in enumerate(keys[1:]):
+            f1 = m.extract(frames(key))
+            idx = m.match(f0, f1)
+            if gms and len(idx):
+                from ride_vo.matching import gms_filter
+
+                idx = gms_filter(f0, f1, idx)
+            n_matches.append(len(idx))
+            pred = move_points(ref_pts, f0.keypoints[idx[:, 0]], f1.keypoints[idx[:, 1]])
+            gt, ok = labels_xy(labels[key])
+            ok &= ref_ok
+            e = np.linalg.norm(pred - gt, axis=1) / height
+            e[~ok] = np.nan
+            # a point whose prediction failed (no matches) counts as its label's distance
+            # from the unmoved start: no motion estimate
+            miss = ok & ~np.isfinite(e)
+            e[miss] = np.linalg.norm(ref_pts[miss] - gt[miss], axis=1) / height
+            errors[r] = e
+            if progress:
+                progress(1)
+        with np.errstate(invalid="ignore"):
+            per_point = np.nanmean(errors, axis=0) if np.isfinite(errors).any() else errors[0]
+        out[m.label] = {
+            "mean_error": float(np.nanmean(errors)) if np.isfinite(errors).any() else None,
+            "per_point": per_point.tolist(),
+            "per_frame": {k: float(np.nanmean(errors[r])) for r, k in enumerate(keys[1:])},
+            "mean_matches": float(np.mean(n_matches)),
+            "image_height": int(height),
+            "gms": bool(gms),
+        }
+    return out
+
+
+# ---- a deforming sequence with known points ---------------------------------------------
+
+
+def _texture(rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
+    try:
+        from ride_vo.synth.noise import fractal_field
+
+        f = fractal_field(rng, shape, (48.0, 16.0, 6.0, 2.5), (1.0, 0.6, 0.45, 0.3))
+    except ImportError:
+        f = sum(
+            cv2.GaussianBlur(rng.standard_normal(shape).astype(np.float32), (0, 0), s) * s
+            for s in (12.0, 4.0, 1.5)
+        )
+    f = (f - f.mean()) / (f.std() + 1e-9)
+    img = 120 + 45 * np.tanh(f)
+    return np.clip(img, 0, 255).astype(np.float32)
+
+
+def _displacement(shape: tuple[int, int], t: float, amp: float, seed: int):
+    """Backward map offset e_t(y) (px) of a smooth deformation at time t in [0, 1]."""
+    h, w = shape
+    rng = np.random.default_rng(seed)
+    waves = [
+        (rng.uniform(0.6, 1.6, 2) * 2 * np.pi / np.array([w, h]), rng.uniform(0, 2 * np.pi, 2))
+        for _ in range(3)
+    ]
+    s = np.sin(np.pi * t)  # breathing-like: out and back
+
+    def e(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ex = np.zeros_like(x, dtype=np.float64)
+        ey = np.zeros_like(x, dtype=np.float64)
+        for (kx, ky), (p, q) in waves:
+            ex += np.sin(kx * x + p) * np.cos(ky * y + q)
+            ey += np.cos(kx * x + q) * np.sin(ky * y + p)
+        drift = 4.0 * t  # slow translation on top of the deformation
+        return amp * s * ex / 3 + drift, amp * s * ey / 3 + 0.5 * drift
+
+    return e
+
+
+def make_deforming_sequence(
+    size: tuple[int, int] = (640, 480),
+    n_frames: int = 521,
+    label_every: int = 10,
+    n_points: int = 20,
+    amplitude_px: float = 12.0,
+    seed: int = 0,
+) -> tuple[list[np.ndarray], dict[int, np.ndarray]]:
+    """Frames of a textured sheet under a smooth deformation, and the exact pixel positions
+    of ``n_points`` material points at every ``label_every``-th frame (from frame
+    ``label_every``, like SuPeR's '000010'...).
+
+    Frame t shows ``I_t(y) = I_0(y + e_t(y))``; a material point p0 of I_0 sits where
+    ``y + e_t(y) = p0``, solved by fixed-point iteration to 1e-6 px.
+    ``size`` is (width, height); BGR uint8 frames.
+    """
+    w, h = size
+    rng = np.random.default_rng(seed)
+    tex = _texture(rng, (h, w))
+    margin = 0.15
+    pts0 = np.c_[
+        rng.uniform(margin * w, (1 - margin) * w, n_points),
+        rng.uniform(margin * h, (1 - margin) * h, n_points),
+    ]
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    frames, labels = [], {}
+    for i in range(n_frames):
+        t = i / max(1, n_frames - 1)
+        e = _displacement((h, w), t, amplitude_px, seed + 1)
+        ex, ey = e(xs, ys)
+        img = cv2.remap(
+            tex,
+            (xs + ex).astype(np.float32),
+            (ys + ey).astype(np.float32),
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REFLECT,
+        )
+        g = np.clip(np.round(img), 0, 255).astype(np.uint8)
+        frames.append(cv2.cvtColor(g, cv2.COLOR_GRAY2BGR))
+        if i >= label_every and i % label_every == 0:
+            p = pts0.copy()
+            for _ in range(100):
+                dx, dy = e(p[:, 0], p[:, 1])
+                q = pts0 - np.c_[dx, dy]
+                done = np.abs(q - p).max() < 1e-7
+                p = q
+                if done:
+                    break
+            labels[i] = p
+    return frames, labels
+
+
+def write_deforming_sequence(folder: str | Path, **kwargs) -> Path:
+    """:func:`make_deforming_sequence` written in SuPeR's layout (see its options)."""
+    frames, labels = make_deforming_sequence(**kwargs)
+    return write_super_layout(folder, frames, labels)

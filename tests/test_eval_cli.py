@@ -1,0 +1,235 @@
+"""Each `ride-vo eval` action end to end on tiny generated inputs (classical features)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from ride_vo.cli import main
+from ride_vo.datasets.base import StereoCalibration
+from ride_vo.datasets.calibration import write_calibration_yaml
+from ride_vo.datasets.conventions import write_tum
+
+W, H = 192, 144
+K = np.array([[170.0, 0, 95.5], [0, 170.0, 71.5], [0, 0, 1]])
+DEPTH = 80.0  # mm, a textured plane facing the camera
+BASELINE = 4.0
+
+
+def _texture(seed: int = 0, size=(H, W)) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    f = sum(
+        cv2.GaussianBlur(rng.standard_normal(size).astype(np.float32), (0, 0), s) * s
+        for s in (6.0, 2.5, 1.2)
+    )
+    f = (f - f.mean()) / f.std()
+    return np.clip(128 + 50 * np.tanh(f), 0, 255).astype(np.uint8)
+
+
+def _plane_view(tex: np.ndarray, T_c0: np.ndarray) -> np.ndarray:
+    """Image of the plane z = DEPTH (camera-0 frame, textured as camera 0 sees it) from a
+    camera with x_c = R x_0 + t."""
+    R, t = T_c0[:3, :3], T_c0[:3, 3]
+    n = np.array([0, 0, 1.0])
+    Hm = K @ (R + np.outer(t, n) / DEPTH) @ np.linalg.inv(K)
+    return cv2.warpPerspective(tex, Hm, (W, H), borderMode=cv2.BORDER_REFLECT)
+
+
+@pytest.fixture(scope="module")
+def stereo_seq(tmp_path_factory) -> Path:
+    """A 5-frame stereo folder: the camera slides over a textured plane; groundtruth.txt."""
+    root = tmp_path_factory.mktemp("seq")
+    (root / "left").mkdir()
+    (root / "right").mkdir()
+    tex = _texture(size=(H * 2, W * 2))[H // 2 : H // 2 + H, W // 2 : W // 2 + W]
+    poses = []
+    for i in range(5):
+        T_wc = np.eye(4)
+        T_wc[:3, 3] = [1.5 * i, 0.7 * i, 0.3 * i * i]
+        a = np.radians(2.0 * i)
+        T_wc[:3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
+        poses.append(T_wc)
+        T_c0 = np.linalg.inv(T_wc)
+        S = np.eye(4)
+        S[0, 3] = -BASELINE  # x_right = x_left + (-b, 0, 0)
+        cv2.imwrite(str(root / "left" / f"frame_{i + 1:05d}.png"), _plane_view(tex, T_c0))
+        cv2.imwrite(str(root / "right" / f"frame_{i + 1:05d}.png"), _plane_view(tex, S @ T_c0))
+    calib = StereoCalibration(
+        K, np.zeros(5), (W, H), K.copy(), np.zeros(5), np.eye(3), np.array([-BASELINE, 0, 0])
+    )
+    write_calibration_yaml(root / "endoscope_calibration.yaml", calib)
+    write_tum(
+        root / "groundtruth.txt",
+        np.arange(5) * 0.2,
+        np.array(poses),
+        unit_mm=True,
+        header="translation unit: mm; timestamp = (frame_index-1)*0.2 s",
+    )
+    return root
+
+
+def _run(argv: list[str]) -> int:
+    return main(["eval", *argv])
+
+
+def test_eval_rotation_end_to_end(tmp_path):
+    imgs = []
+    for s in range(2):
+        p = tmp_path / f"img{s}.png"
+        cv2.imwrite(str(p), _texture(s))
+        imgs.append(str(p))
+    out = tmp_path / "rot"
+    rc = _run(
+        ["rotation", *imgs, "--angle-step", "90", "--features", "sift", "orb", "-o", str(out), "-q"]
+    )
+    assert rc == 0
+    res = json.loads((out / "results.json").read_text())["results"]
+    assert set(res) == {"sift:mnn", "orb:mnn"}
+    # quarter turns are pixel-exact: SIFT matches almost perfectly
+    assert res["sift:mnn"]["mma"]["3.0"] > 0.9
+    assert len(res["sift:mnn"]["per_angle"]) == 4
+    assert (out / "mma_per_angle.png").stat().st_size > 1000
+    assert "| sift:mnn |" in (out / "results.md").read_text()
+
+
+def test_eval_pose_stereo_and_rolled_temporal(stereo_seq, tmp_path):
+    out = tmp_path / "stereo"
+    rc = _run(["pose", str(stereo_seq), "--features", "sift", "--sift-ratio", "-o", str(out), "-q"])
+    assert rc == 0
+    res = json.loads((out / "results.json").read_text())["results"]
+    assert set(res) == {"sift:mnn", "sift:ratio"}
+    assert res["sift:mnn"]["n_pairs"] == 5
+    for v in res.values():
+        assert all(0.0 <= a <= 1.0 for a in v["auc"].values())
+    assert (out / "pose_error_cdf.png").is_file()
+    out2 = tmp_path / "temporal"
+    rc = _run(
+        [
+            "pose",
+            str(stereo_seq),
+            "--pairs",
+            "temporal",
+            "--gaps",
+            "1",
+            "2",
+            "--rolls",
+            "0",
+            "90",
+            "--features",
+            "sift",
+            "-o",
+            str(out2),
+            "-q",
+        ]
+    )
+    assert rc == 0
+    r2 = json.loads((out2 / "results.json").read_text())["results"]["sift:mnn"]
+    assert r2["n_pairs"] == (4 + 3) * 2
+    assert set(r2["groups"]) == {
+        "gap 1, roll 0",
+        "gap 1, roll 90",
+        "gap 2, roll 0",
+        "gap 2, roll 90",
+    }
+    assert (out2 / "auc_per_group.png").is_file()
+    md = (out2 / "results.md").read_text()
+    assert "## Per group" in md and "gap 2, roll 90" in md
+
+
+def test_eval_tracking_synthetic_beats_standing_still(tmp_path):
+    from ride_vo.eval.tracking import labels_xy, read_labels
+
+    out = tmp_path / "trk"
+    data = tmp_path / "super"
+    rc = _run(
+        [
+            "tracking",
+            "--synthetic",
+            str(data),
+            "--synthetic-frames",
+            "41",
+            "--synthetic-size",
+            "240x180",
+            "--features",
+            "sift",
+            "-o",
+            str(out),
+            "-q",
+        ]
+    )
+    assert rc == 0
+    assert (data / "rgb" / "000040-left.png").is_file() and (data / "labels.pkl").is_file()
+    labels = read_labels(data / "labels.pkl")
+    assert list(labels) == ["000010", "000020", "000030", "000040"]
+    res = json.loads((out / "results.json").read_text())["results"]["sift:mnn"]
+    ref = labels_xy(labels["000010"])[0]
+    still = (
+        np.mean(
+            [
+                np.linalg.norm(labels_xy(v)[0] - ref, axis=1).mean()
+                for v in list(labels.values())[1:]
+            ]
+        )
+        / 180
+    )
+    assert len(res["per_point"]) == 20
+    assert res["mean_error"] < 0.5 * still
+    assert (out / "tracking_per_point.png").is_file()
+
+
+def test_eval_traj_known_offset_from_files_folders_and_sequence(stereo_seq, tmp_path):
+    from ride_vo.datasets.ground_truth import read_ground_truth
+
+    gt = read_ground_truth(stereo_seq / "groundtruth.txt")
+    est = gt.T_wc.copy()
+    est[:, 1, 3] += 3.0  # 3 mm off along y
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    write_tum(run_dir / "trajectory.txt", gt.timestamps, est)  # metres, as `ride-vo run` writes
+    out = tmp_path / "traj"
+    # a run output folder against a sequence folder holding ground truth
+    rc = _run(["traj", str(run_dir), str(stereo_seq), "--align", "none", "-o", str(out)])
+    assert rc == 0
+    r = json.loads((out / "results.json").read_text())
+    assert r["ate_mm"]["rmse"] == pytest.approx(3.0, abs=1e-5)
+    assert r["n_poses"] == 5
+    # SE(3) alignment removes the offset; TUM files on both sides
+    rc = _run(
+        [
+            "traj",
+            str(run_dir / "trajectory.txt"),
+            str(stereo_seq / "groundtruth.txt"),
+            "-o",
+            str(out),
+        ]
+    )
+    assert rc == 0
+    assert json.loads((out / "results.json").read_text())["ate_mm"]["rmse"] == pytest.approx(
+        0.0, abs=1e-5
+    )
+    assert (out / "trajectory.png").stat().st_size > 1000
+
+
+def test_eval_bad_input_is_one_line_error(tmp_path, capsys):
+    rc = _run(
+        ["traj", str(tmp_path / "missing.txt"), str(tmp_path / "gt.txt"), "-o", str(tmp_path / "o")]
+    )
+    assert rc != 0
+    err = capsys.readouterr().err
+    assert "missing.txt" in err and "Traceback" not in err
+    rc = _run(
+        [
+            "rotation",
+            str(tmp_path / "nope.png"),
+            "--features",
+            "sift",
+            "-o",
+            str(tmp_path / "o"),
+            "-q",
+        ]
+    )
+    assert rc != 0
