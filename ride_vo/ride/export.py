@@ -51,6 +51,7 @@ from ride_vo.ride.network import (
     build_model,
     get_config,
     orientation_index,
+    random_model,
 )
 
 CHECKPOINT_FORMAT = "ride-vo-checkpoint/1"
@@ -294,9 +295,9 @@ def export_onnx(
 
 
 def export_random(config: str | RideConfig, out_path: str | Path, seed: int = 0, **kw: Any) -> Path:
-    """Export random weights of a configuration (for tests and speed benchmarks)."""
-    torch.manual_seed(seed)
-    model = build_model(config).eval()
+    """Export random weights of a configuration (for tests and speed benchmarks), with
+    BatchNorm statistics calibrated on smooth noise (``network.random_model``)."""
+    model = random_model(config, seed)
     training = {"weights": "random", "seed": seed}
     training.update(kw.pop("training", None) or {})
     return export_onnx(model, out_path, training=training, **kw)

@@ -222,6 +222,37 @@ def build_model(config: str | RideConfig | dict) -> nn.Module:
     return RideNet(cfg) if cfg.equivariant else SiLKNet(cfg)
 
 
+def calibrate_batchnorm(model: nn.Module, images: torch.Tensor) -> nn.Module:
+    """Set every BatchNorm's running statistics to those of ``images`` [B,1,H,W] (one
+    cumulative pass, no gradient) and return the model in eval mode.
+
+    Gives random-weight networks (tests, speed benchmarks) normalised activations instead
+    of the default mean 0 / variance 1 statistics, under which deep ReLU stacks die or blow up.
+    """
+    bns = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    saved = [m.momentum for m in bns]
+    for m in bns:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative average
+    model.train()
+    with torch.no_grad():
+        model(images)
+    for m, mom in zip(bns, saved):
+        m.momentum = mom
+    return model.eval()
+
+
+def random_model(config: str | RideConfig | dict, seed: int = 0, size: int = 96) -> nn.Module:
+    """A random-weight network (eval mode) with BatchNorm calibrated on smooth random images
+    (deterministic for a seed): for tests and timing, not for features that mean anything."""
+    gen = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    model = build_model(config)
+    x = torch.rand(4, 1, size, size, generator=gen)
+    x = F.avg_pool2d(F.pad(x, (2, 2, 2, 2), mode="reflect"), 5, stride=1)  # smooth a little
+    return calibrate_batchnorm(model, x)
+
+
 # ---- orientation and group alignment (pure tensor functions, ONNX-exportable) ----------
 
 
