@@ -90,6 +90,11 @@ class Sequence:
 
     def __init__(self) -> None:
         self.skipped: dict[int, str] = {}
+        # set by the readers: per-frame timestamps (s), file frame numbers, and the
+        # ground-truth poses by frame index (T_wc, mm) for the frames that have one
+        self.timestamps: np.ndarray = np.zeros(0)
+        self.frame_numbers: list[int] = []
+        self.poses: dict[int, np.ndarray] = {}
 
     def __len__(self) -> int:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -110,11 +115,17 @@ class Sequence:
 
     @property
     def has_ground_truth(self) -> bool:
-        return False
+        return bool(getattr(self, "poses", None))
 
     def ground_truth(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """``(timestamps (N,) s, T_wc (N,4,4) mm)`` of the frames with a pose, or None."""
-        return None
+        """``(timestamps (N,) s, T_wc (N,4,4) mm)`` of the frames with a pose, or None.
+
+        Timestamps are the frames' own (``self.timestamps``), in frame order."""
+        poses = getattr(self, "poses", None)
+        if not poses:
+            return None
+        idx = sorted(poses)
+        return np.asarray(self.timestamps)[idx].copy(), np.stack([poses[i] for i in idx])
 
     @property
     def rectification(self) -> Rectification:

@@ -138,7 +138,7 @@ class MonoSequence(Sequence):
         gt_path = Path(ground_truth) if ground_truth is not None else folder / "groundtruth.txt"
         if ground_truth is not None and not gt_path.is_file():
             raise InputError(f"ground truth {gt_path}: file not found")
-        self.poses: dict[int, np.ndarray] = {}
+        self.poses = {}
         if gt_path.is_file() and (ground_truth is not None or self.video is None):
             gt = read_ground_truth(gt_path)
             self.poses = poses_for_frames(gt, self.frame_numbers, self.timestamps)
@@ -146,16 +146,6 @@ class MonoSequence(Sequence):
 
     def __len__(self) -> int:
         return self._n
-
-    @property
-    def has_ground_truth(self) -> bool:
-        return bool(self.poses)
-
-    def ground_truth(self) -> tuple[np.ndarray, np.ndarray] | None:
-        if not self.poses:
-            return None
-        idx = sorted(self.poses)
-        return self.timestamps[idx].copy(), np.stack([self.poses[i] for i in idx])
 
     def _load(self, i: int) -> Frame:
         t = float(self.timestamps[i])

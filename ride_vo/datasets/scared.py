@@ -339,7 +339,8 @@ class ScaredKeyframeSequence(Sequence):
             raise InputError(f"fps must be positive, got {fps}")
         self.fps = rate
         self.timestamps = np.arange(n, dtype=np.float64) / rate
-        self.poses: dict[int, np.ndarray] = {}
+        self.frame_numbers = list(range(n))  # = the %06d of frame_data / scene_points
+        self.poses = {}
         if ground_truth is not None:
             gt = read_ground_truth(ground_truth)
             self.poses = poses_for_frames(gt, list(range(n)), self.timestamps)
@@ -353,16 +354,6 @@ class ScaredKeyframeSequence(Sequence):
 
     def __len__(self) -> int:
         return self._n
-
-    @property
-    def has_ground_truth(self) -> bool:
-        return bool(self.poses)
-
-    def ground_truth(self) -> tuple[np.ndarray, np.ndarray] | None:
-        if not self.poses:
-            return None
-        idx = sorted(self.poses)
-        return self.timestamps[idx].copy(), np.stack([self.poses[i] for i in idx])
 
     # ---- depth ------------------------------------------------------------------------------
 

@@ -191,7 +191,7 @@ class StereoFolderSequence(Sequence):
         self.fps = (
             round(float(1.0 / np.median(np.diff(self.timestamps))), 6) if n > 1 else DEFAULT_FPS
         )
-        self.poses: dict[int, np.ndarray] = {}
+        self.poses = {}
         if self.gt is not None:
             if self.gt.has_frame_rule:
                 self.poses = associate_by_frame_number(self.gt, self.frame_numbers)
@@ -211,16 +211,6 @@ class StereoFolderSequence(Sequence):
 
     def __len__(self) -> int:
         return len(self.left_files)
-
-    @property
-    def has_ground_truth(self) -> bool:
-        return bool(self.poses)
-
-    def ground_truth(self) -> tuple[np.ndarray, np.ndarray] | None:
-        if not self.poses:
-            return None
-        idx = sorted(self.poses)
-        return self.timestamps[idx].copy(), np.stack([self.poses[i] for i in idx])
 
     def _depth(self, i: int) -> np.ndarray | None:
         if not self.depth_dir.is_dir():
