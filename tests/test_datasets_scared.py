@@ -16,7 +16,13 @@ from ride_vo.datasets import open_sequence
 from ride_vo.datasets.base import StereoCalibration
 from ride_vo.datasets.calibration import write_calibration_yaml
 from ride_vo.datasets.conventions import SCARED_POSE_CONVENTION, encode_scared_pose
-from ride_vo.datasets.scared import ScaredKeyframeSequence, depth_from_points, read_frame_data
+from ride_vo.datasets.scared import (
+    ScaredKeyframeSequence,
+    depth_from_points,
+    frame_data_dict,
+    read_frame_data,
+    write_frame_data,
+)
 from ride_vo.errors import InputError
 
 W, H = 64, 48  # one eye; the stacked video is W x 2H
@@ -288,6 +294,17 @@ def test_read_frame_data_sources_agree(tmp_path):
         read_frame_data(b"{")
 
 
+def test_frame_data_writer_matches_scared_layout(tmp_path):
+    c = calib()
+    hand = json.loads(frame_data_json(c, encode_scared_pose(truth_pose(3), "T_cw"), 3))
+    made = frame_data_dict(c, truth_pose(3), "T_cw", timestamp_us=1566350071557156 + 40000 * 3)
+    assert made == hand  # same keys, nesting and values as SCARED's files
+    write_frame_data(tmp_path / "frame_data000003.json", c, truth_pose(3), "T_wc")
+    cal, pose = read_frame_data(tmp_path / "frame_data000003.json")
+    np.testing.assert_array_equal(pose, truth_pose(3))
+    np.testing.assert_array_equal(cal.R, c.R)
+
+
 @pytest.mark.shared_data
 def test_genuine_d8_frame_data_parses_exactly(shared_data: Path):
     path = shared_data / "scared_d8_frame_data" / "frame_data000000.json"
@@ -305,6 +322,13 @@ def test_genuine_d8_frame_data_parses_exactly(shared_data: Path):
     np.testing.assert_array_equal(pose, np.array(data["camera-pose"]))
     assert c.T[0] == -4.348184585571289 and c.K_left[0, 0] == 1024.0877685546875
     assert c.baseline_mm == pytest.approx(4.348, abs=0.001)
+    # our writer produces the genuine file's structure (keys, nesting, shapes)
+    made = frame_data_dict(c, np.eye(4), timestamp_us=data["timestamp"])
+    assert made.keys() == data.keys() and made["camera-calibration"].keys() == cc.keys()
+    for k in cc:
+        assert np.shape(made["camera-calibration"][k]) == np.shape(cc[k]), k
+    again = frame_data_dict(c, np.linalg.inv(pose), "T_cw")["camera-pose"]
+    np.testing.assert_allclose(again, pose, atol=1e-12)
     # the left image of that frame is 1280x1024: the calibration fits it
     img = cv2.imread(str(shared_data / "scared_d8_frame_data" / "frame_data000000_left.png"))
     if img is not None:

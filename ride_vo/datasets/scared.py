@@ -127,6 +127,53 @@ def read_frame_data(
     return calib, pose
 
 
+def frame_data_dict(
+    calib: StereoCalibration,
+    T_wc: np.ndarray,
+    pose_convention: str | None = None,
+    timestamp_us: int | None = None,
+) -> dict:
+    """The SCARED ``frame_data`` object for a frame: ``camera-calibration`` in SCARED's
+    layout (``DL``/``DR`` as ``[[...]]``, ``T`` as ``[[x], [y], [z]]``) and
+    ``camera-pose = encode_scared_pose(T_wc, pose_convention)`` (default convention
+    :data:`~ride_vo.datasets.conventions.SCARED_POSE_CONVENTION`). For writers of
+    synthetic SCARED folders; :func:`read_frame_data` reads it back exactly."""
+    from ride_vo.datasets.conventions import encode_scared_pose
+
+    if not calib.is_stereo:
+        raise InputError("frame_data needs a stereo calibration (K_right, R, T)")
+    D2 = np.zeros(5) if calib.D_right is None else np.asarray(calib.D_right, np.float64)
+    out: dict[str, Any] = {
+        "camera-calibration": {
+            "DL": [np.asarray(calib.D_left, np.float64).ravel().tolist()],
+            "DR": [D2.ravel().tolist()],
+            "KL": np.asarray(calib.K_left, np.float64).tolist(),
+            "KR": np.asarray(calib.K_right, np.float64).tolist(),
+            "R": np.asarray(calib.R, np.float64).tolist(),
+            "T": [[float(v)] for v in np.asarray(calib.T, np.float64).ravel()],
+        },
+        "camera-pose": encode_scared_pose(T_wc, pose_convention or SCARED_POSE_CONVENTION).tolist(),
+    }
+    if timestamp_us is not None:
+        out["timestamp"] = int(timestamp_us)
+    return out
+
+
+def write_frame_data(
+    path: str | Path,
+    calib: StereoCalibration,
+    T_wc: np.ndarray,
+    pose_convention: str | None = None,
+    timestamp_us: int | None = None,
+) -> None:
+    """Write one ``frame_data%06d.json`` (see :func:`frame_data_dict`)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(
+        json.dumps(frame_data_dict(calib, T_wc, pose_convention, timestamp_us), indent=4)
+    )
+
+
 def _iter_frame_data_sources(data_dir: Path):
     """Yield (frame number, name, bytes) from frame_data.tar.gz or frame_data/."""
     tar_path = data_dir / "frame_data.tar.gz"
