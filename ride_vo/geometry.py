@@ -187,7 +187,9 @@ def essential_pose(
     if mask.sum() < 5:
         return fail
     try:
-        _, R, t, mask2 = cv2.recoverPose(E, p0, p1, K, mask=mask.copy())
+        # distanceThresh: OpenCV's default (50 x the unit baseline) drops every point of a
+        # short-baseline pair (endoscope frames move ~1 mm at ~50 mm depth)
+        _, R, t, mask2, _ = cv2.recoverPose(E, p0, p1, K, distanceThresh=1e6, mask=mask.copy())
     except cv2.error:
         return fail
     inl = mask2.reshape(-1) > 0
@@ -258,37 +260,70 @@ def pnp_pose(
     return PnPResult(True, T, mask)
 
 
+def sampson_errors_px(
+    pts0: np.ndarray, pts1: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray
+) -> np.ndarray:
+    """Sampson epipolar distance (px) of pixel pairs under the motion ``x1 = R x0 + t``."""
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]], dtype=np.float64)
+    Ki = np.linalg.inv(K)
+    F = Ki.T @ tx @ R @ Ki
+    x0 = np.c_[np.asarray(pts0, np.float64).reshape(-1, 2), np.ones(len(pts0))]
+    x1 = np.c_[np.asarray(pts1, np.float64).reshape(-1, 2), np.ones(len(pts1))]
+    Fx0 = x0 @ F.T
+    Ftx1 = x1 @ F
+    num = np.sum(x1 * Fx0, axis=1) ** 2
+    den = Fx0[:, 0] ** 2 + Fx0[:, 1] ** 2 + Ftx1[:, 0] ** 2 + Ftx1[:, 1] ** 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.sqrt(num / den)
+
+
 @dataclass
 class PoseCheck:
-    """Agreement between a metric PnP pose and an up-to-scale essential-matrix pose."""
+    """Agreement between a metric PnP pose and the MAGSAC++ essential-matrix estimate.
+
+    ``support_ratio``: matches that PnP's motion explains epipolarly (Sampson distance under
+    the threshold) divided by those the essential matrix explains; the angles are reported
+    for information (at short baselines the essential matrix's direction is ill-posed:
+    the rotation/translation ambiguity), the decision uses the ratio and the rotation.
+    """
 
     rotation_diff_deg: float
-    direction_diff_deg: float  # NaN when the translation is too small to have a direction
+    direction_diff_deg: float  # NaN when the translation is too short to have a direction
+    support_ratio: float
     consistent: bool
 
 
 def check_poses(
     T_cr_pnp: np.ndarray,
     rel: RelativePose,
-    max_rotation_deg: float = 3.0,
-    max_direction_deg: float = 30.0,
+    pts0: np.ndarray | None = None,
+    pts1: np.ndarray | None = None,
+    K: np.ndarray | None = None,
+    threshold_px: float = 1.0,
+    min_support_ratio: float = 0.8,
+    max_rotation_deg: float = 5.0,
     min_translation_mm: float = 0.5,
 ) -> PoseCheck:
-    """Compare PnP's ``T_cr`` with the essential-matrix ``R``/``t_dir`` (same two views).
+    """Compare PnP's ``T_cr`` (view 0 = reference -> view 1) with the essential estimate.
 
-    The translation direction is only compared when PnP's translation is longer than
-    ``min_translation_mm`` (a short baseline has no reliable direction).
+    With the correspondences (``pts0``, ``pts1``, ``K``) the check is epipolar support;
+    without them only the rotation difference is tested.
     """
     if not rel.ok:
-        return PoseCheck(float("nan"), float("nan"), False)
+        return PoseCheck(float("nan"), float("nan"), float("nan"), False)
     dR = rotation_angle_deg(T_cr_pnp[:3, :3] @ rel.R.T)
     t = T_cr_pnp[:3, 3]
-    if np.linalg.norm(t) >= min_translation_mm:
-        dt = angle_between_deg(t, rel.t_dir)
-    else:
-        dt = float("nan")
-    ok = dR <= max_rotation_deg and (not np.isfinite(dt) or dt <= max_direction_deg)
-    return PoseCheck(dR, dt, bool(ok))
+    dt = (
+        angle_between_deg(t, rel.t_dir) if np.linalg.norm(t) >= min_translation_mm else float("nan")
+    )
+    ratio = float("nan")
+    ok = dR <= max_rotation_deg
+    if pts0 is not None and pts1 is not None and K is not None and np.linalg.norm(t) > 1e-9:
+        e_pnp = sampson_errors_px(pts0, pts1, K, T_cr_pnp[:3, :3], t / np.linalg.norm(t))
+        n_ess = max(rel.n_inliers, 1)
+        ratio = float(np.sum(e_pnp < threshold_px)) / n_ess
+        ok = ok and ratio >= min_support_ratio
+    return PoseCheck(dR, dt, ratio, bool(ok))
 
 
 def median_parallax_px(

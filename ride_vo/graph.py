@@ -50,6 +50,27 @@ class WindowResult:
     outliers: set[tuple[int, int]] = field(default_factory=set)
 
 
+def observation_errors(
+    K: np.ndarray,
+    poses: dict[int, np.ndarray],
+    points: dict[int, np.ndarray],
+    observations: list[Observation],
+) -> tuple[np.ndarray, list[int]]:
+    """Left-image reprojection error (px) of each usable observation, and their indices."""
+    idx = [i for i, o in enumerate(observations) if o.kf in poses and o.lm in points]
+    if not idx:
+        return np.zeros(0), idx
+    errs = np.empty(len(idx))
+    by_kf: dict[int, list[int]] = {}
+    for n, i in enumerate(idx):
+        by_kf.setdefault(observations[i].kf, []).append(n)
+    for kf, ns in by_kf.items():
+        X = np.array([points[observations[idx[n]].lm] for n in ns])
+        uv = np.array([observations[idx[n]].uv for n in ns])
+        errs[ns] = reprojection_errors(K, inv_se3(poses[kf]), X, uv)
+    return errs, idx
+
+
 def mean_reprojection_error(
     K: np.ndarray,
     poses: dict[int, np.ndarray],
@@ -58,12 +79,8 @@ def mean_reprojection_error(
     cap_px: float = 50.0,
 ) -> float:
     """Mean left-image reprojection error (px, each capped at ``cap_px``)."""
-    errs = []
-    for o in observations:
-        if o.kf in poses and o.lm in points:
-            e = reprojection_errors(K, inv_se3(poses[o.kf]), points[o.lm][None], o.uv[None])[0]
-            errs.append(min(float(e), cap_px))
-    return float(np.mean(errs)) if errs else 0.0
+    errs, _ = observation_errors(K, poses, points, observations)
+    return float(np.minimum(errs, cap_px).mean()) if len(errs) else 0.0
 
 
 def refine_window(
@@ -179,12 +196,7 @@ def refine_window(
     after = mean_reprojection_error(K, new_poses, new_points, observations)
     if not np.isfinite(after) or after > before * 1.5 + 1.0:
         return WindowResult(dict(poses), dict(points), before, before, iters, ok=False)
-    outl = set()
-    for o in observations:
-        if o.kf in new_poses and o.lm in used_lm:
-            e = reprojection_errors(
-                K, inv_se3(new_poses[o.kf]), new_points[o.lm][None], o.uv[None]
-            )[0]
-            if e > 3.0 * cfg.pixel_sigma * cfg.huber_k * 2:
-                outl.add((o.kf, o.lm))
+    errs, idx = observation_errors(K, new_poses, {j: new_points[j] for j in used_lm}, observations)
+    limit = 3.0 * cfg.pixel_sigma * cfg.huber_k * 2
+    outl = {(observations[i].kf, observations[i].lm) for e, i in zip(errs, idx) if e > limit}
     return WindowResult(new_poses, new_points, before, after, iters, ok=True, outliers=outl)

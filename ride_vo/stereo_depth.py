@@ -98,17 +98,24 @@ def sample_map(values: np.ndarray, pts: np.ndarray, radius: int = 1) -> np.ndarr
     h, w = values.shape[:2]
     p = np.rint(np.asarray(pts, dtype=np.float64).reshape(-1, 2)).astype(np.int64)
     out = np.full(len(p), np.nan, np.float64)
-    for i, (x, y) in enumerate(p):
-        if not (0 <= x < w and 0 <= y < h):
-            continue
-        win = values[max(0, y - radius) : y + radius + 1, max(0, x - radius) : x + radius + 1]
-        v = win[np.isfinite(win) & (win > 0)]
-        if v.size == 0:
-            continue
-        med = float(np.median(v))
-        if v.max() - v.min() > 0.1 * abs(med):
-            continue
-        out[i] = med
+    if len(p) == 0:
+        return out
+    inside = (p[:, 0] >= 0) & (p[:, 0] < w) & (p[:, 1] >= 0) & (p[:, 1] < h)
+    offs = np.arange(-radius, radius + 1)
+    dx, dy = np.meshgrid(offs, offs)
+    xs = np.clip(p[:, 0, None] + dx.reshape(1, -1), 0, w - 1)
+    ys = np.clip(p[:, 1, None] + dy.reshape(1, -1), 0, h - 1)
+    win = values[ys, xs].astype(np.float64)  # (N, (2r+1)^2)
+    win[~(win > 0)] = np.nan
+    ok = inside & np.isfinite(win).any(axis=1)
+    if not ok.any():
+        return out
+    wv = win[ok]
+    med = np.nanmedian(wv, axis=1)
+    spread = np.nanmax(wv, axis=1) - np.nanmin(wv, axis=1)
+    good = spread <= 0.1 * np.abs(med)
+    vals = np.where(good, med, np.nan)
+    out[np.flatnonzero(ok)] = vals
     return out
 
 

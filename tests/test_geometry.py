@@ -73,11 +73,18 @@ def test_pnp_recovers_metric_pose_and_agrees_with_essential():
     assert np.linalg.norm(res.T_cr[:3, 3] - T10[:3, 3]) < 0.1  # mm
     assert res.inliers[bad].mean() < 0.1 and res.inliers[~bad].mean() > 0.9
     rel = g.essential_pose(p0, p1, K)
-    chk = g.check_poses(res.T_cr, rel)
-    assert chk.consistent and chk.rotation_diff_deg < 0.5
+    chk = g.check_poses(res.T_cr, rel, p0, p1, K)
+    assert chk.consistent and chk.rotation_diff_deg < 0.5 and chk.support_ratio > 0.95
     # a wrong rotation is flagged
     wrong = g.se3(g.rodrigues_to_matrix(np.radians([0, 0, 10])) @ res.T_cr[:3, :3], res.T_cr[:3, 3])
     assert not g.check_poses(wrong, rel).consistent
+    bad = g.check_poses(wrong, rel, p0, p1, K)
+    assert not bad.consistent and bad.support_ratio < 0.5
+    # a small rotation error passes the angle test but not the epipolar support
+    slight = g.se3(
+        g.rodrigues_to_matrix(np.radians([0, 1.5, 0])) @ res.T_cr[:3, :3], res.T_cr[:3, 3]
+    )
+    assert not g.check_poses(slight, rel, p0, p1, K).consistent
 
 
 def test_reprojection_and_parallax():

@@ -1,0 +1,122 @@
+"""``ride-vo run``: track a stereo sequence into a metric trajectory (thin layer over
+:func:`ride_vo.tracker.track`)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+HELP = "track a stereo sequence into a metric trajectory (trajectory, map, summary, run.rrd)"
+
+REPO = Path(__file__).resolve().parents[2]
+SAMPLE_DIR = REPO / "sequences"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "sequence",
+        nargs="?",
+        help="sequence folder (stereo folder, SCARED keyframe); default: the bundled sample in sequences/",
+    )
+    p.add_argument("-o", "--out", help="output folder (default: runs/<sequence-name>/)")
+    p.add_argument(
+        "--features", help="extractor: ride-t, ride, ride-l, silk, sift, orb, akaze (default: auto)"
+    )
+    p.add_argument("--frames", help="START:END, 0-based, END exclusive (default: all)")
+    p.add_argument("--config", help="JSON/YAML file of tracker settings (may name a 'preset')")
+    p.add_argument("--preset", help="named preset: default, fast, accurate")
+    p.add_argument("--ground-truth", help="TUM file of ground truth overriding the sequence's own")
+    p.add_argument("--no-record", action="store_true", help="do not write run.rrd")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or report")
+
+
+def default_sample() -> Path:
+    """The bundled sample: the first sequence folder under sequences/."""
+    from ride_vo.errors import InputError
+
+    if SAMPLE_DIR.is_dir():
+        cands = sorted(d for d in SAMPLE_DIR.iterdir() if d.is_dir() and (d / "left").is_dir())
+        if cands:
+            return cands[0]
+    raise InputError(f"no SEQUENCE given and no bundled sample found in {SAMPLE_DIR}")
+
+
+def report(summary: dict, out: Path) -> str:
+    """The one-screen final report."""
+    f = summary["features"]
+    ms = summary.get("ms_per_frame", {})
+    lines = [
+        f"ride-vo run: {summary['sequence']['name']}  ({summary['status']})",
+        f"  features      {f['name']}"
+        + (f" @ {f['input_size']} px" if f.get("input_size") else "")
+        + f", matcher {f['matcher']}",
+    ]
+    if f.get("note"):
+        lines.append(f"                {f['note']}")
+    inl = summary["inliers"]
+    lines += [
+        f"  frames        {summary['frames_posed']} posed of {summary['frames_processed']} processed"
+        f" ({len(summary['lost_frames'])} lost, {len(summary['skipped_frames'])} skipped)",
+        f"  keyframes     {summary['keyframes']}, segments {summary['n_segments']}, map points {summary['map_points']}",
+        f"  inliers       mean {inl['mean']:.0f}, median {inl['median']:.0f}, min {inl['min']}",
+        f"  depth         keypoints with depth {100 * summary['depth']['keypoints_with_depth_mean']:.0f}%"
+        f", dense coverage {100 * summary['depth']['dense_coverage_mean']:.0f}%",
+        f"  speed         {summary['fps']:.2f} frames/s end to end; ms/frame: "
+        + ", ".join(f"{k} {v:.0f}" for k, v in ms.items()),
+    ]
+    for lf in (summary["lost_frames"] + summary["skipped_frames"])[:5]:
+        lines.append(f"  frame {lf['frame']:>5}   {lf['reason']}")
+    acc = summary.get("accuracy")
+    if acc and "error" not in acc:
+        lines.append(
+            f"  ATE           SE(3) {acc['ate_se3_rmse_mm']:.2f} mm RMSE"
+            + (
+                f" ({acc['ate_se3_pct_of_path']:.2f}% of {acc['path_length_mm']:.1f} mm path)"
+                if acc.get("ate_se3_pct_of_path") is not None
+                else ""
+            )
+            + f", Sim(3) {acc['ate_sim3_rmse_mm']:.2f} mm (scale {acc['sim3_scale']:.3f})"
+        )
+        if acc.get("rpe_trans_mm_mean") is not None:
+            pct = acc.get("rpe_trans_pct")
+            lines.append(
+                f"  RPE           {acc['rpe_trans_mm_mean']:.3f} mm/frame"
+                + (f" ({pct:.1f}% of distance)" if pct is not None else "")
+                + f", {acc['rpe_rot_deg_per_frame']:.3f} deg/frame"
+            )
+    elif acc:
+        lines.append(f"  accuracy      {acc['error']}")
+    lines.append(
+        f"  outputs       {out}/ trajectory.txt keyframes.txt points.ply summary.json"
+        + (" run.rrd" if (out / "run.rrd").exists() else "")
+    )
+    if (out / "run.rrd").exists():
+        lines.append(f"  view with     rerun {out / 'run.rrd'}")
+    return "\n".join(lines)
+
+
+def main(args: argparse.Namespace) -> int:
+    import logging
+
+    from ride_vo.datasets import open_sequence
+    from ride_vo.tracker import TrackerConfig, load_config, parse_frames, preset, track
+
+    if args.quiet:
+        logging.getLogger().setLevel(logging.WARNING)
+    path = Path(args.sequence) if args.sequence else default_sample()
+    seq = open_sequence(path, ground_truth=args.ground_truth)
+    cfg = (
+        load_config(args.config)
+        if args.config
+        else (preset(args.preset) if args.preset else TrackerConfig())
+    )
+    if args.features:
+        cfg.features = args.features
+    if args.no_record:
+        cfg.record = False
+    frames = parse_frames(args.frames, len(seq))
+    out = Path(args.out) if args.out else Path("runs") / seq.name
+    res = track(seq, cfg, out, frames=frames, progress=not args.quiet)
+    if not args.quiet:
+        print(report(res.summary, out))
+    return 0

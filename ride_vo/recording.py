@@ -1,0 +1,230 @@
+"""Rerun recording of a tracking run (``run.rrd``; open it with ``rerun run.rrd``).
+
+Entity layout (all 3D in mm, the tracker's world = the first keyframe's left camera):
+
+- ``world/camera``: ``Transform3D`` (camera-to-world; rerun quaternions are xyzw) and
+  ``Pinhole`` (rectified left K): the camera frustum at the current pose.
+- ``world/camera/image``: the rectified left image (JPEG); ``.../keypoints`` (Points2D) and
+  ``.../matches`` (LineStrips2D from the keyframe keypoint to the current one, inliers
+  green, outliers red) are drawn on it.
+- ``world/trajectory/estimated``: the estimated camera path so far (LineStrips3D);
+  ``world/trajectory/ground_truth`` when the sequence has one (static, expressed in the
+  tracker's world by the first frame's pose); ``world/keyframes`` (Points3D).
+- ``world/map_points``: keyframe map points (Points3D).
+- ``plots/inliers_and_matches/{inliers,matches}``, ``plots/time_ms/<stage>``: scalar
+  time series; ``events``: text log of losses, recoveries and skipped frames.
+
+Everything is on the ``frame`` timeline (sequence = frame index). rerun is imported
+inside the class so the module imports without it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+INLIER_COLOR = (40, 220, 60)
+OUTLIER_COLOR = (230, 40, 40)
+KEYPOINT_COLOR = (255, 200, 0)
+EST_COLOR = (0, 160, 255)
+GT_COLOR = (255, 120, 0)
+
+
+def _quat_xyzw(R: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(R).as_quat()  # xyzw
+
+
+class Recorder:
+    """Writes a rerun recording as the run goes. ``path=None`` makes every call a no-op."""
+
+    def __init__(
+        self,
+        path: str | Path | None,
+        K: np.ndarray,
+        image_size: tuple[int, int],
+        app_id: str = "ride-vo",
+        jpeg_quality: int = 75,
+        max_match_lines: int = 400,
+    ) -> None:
+        self.enabled = path is not None
+        self.K = np.asarray(K, dtype=np.float64)
+        self.w, self.h = image_size
+        self.jpeg_quality = jpeg_quality
+        self.max_match_lines = max_match_lines
+        self._traj: list[np.ndarray] = []
+        self._kf_pos: list[np.ndarray] = []
+        if not self.enabled:
+            return
+        import rerun as rr
+        import rerun.blueprint as rrb
+
+        self.rr = rr
+        self.rec = rr.RecordingStream(app_id)
+        self.rec.save(str(path))
+        blueprint = rrb.Blueprint(
+            rrb.Horizontal(
+                rrb.Spatial3DView(name="trajectory and map", origin="world"),
+                rrb.Vertical(
+                    rrb.Spatial2DView(name="left image and matches", origin="world/camera/image"),
+                    rrb.TimeSeriesView(name="inliers", origin="plots/inliers_and_matches"),
+                    rrb.TimeSeriesView(name="time per stage (ms)", origin="plots/time_ms"),
+                    row_shares=[3, 1, 1],
+                ),
+                column_shares=[1, 1],
+            ),
+            collapse_panels=True,
+        )
+        self.rec.send_blueprint(blueprint)
+        self.rec.log("world", rr.ViewCoordinates.RDF, static=True)  # x right, y down, z fwd
+        self.rec.log(
+            "world/camera",
+            rr.Pinhole(
+                image_from_camera=self.K,
+                width=self.w,
+                height=self.h,
+                image_plane_distance=5.0,
+            ),
+            static=True,
+        )
+
+    # ---- per run ------------------------------------------------------------------------
+
+    def log_ground_truth(self, positions_mm: np.ndarray) -> None:
+        """Ground-truth camera positions (N,3) mm in the tracker's world."""
+        if not self.enabled or len(positions_mm) == 0:
+            return
+        rr = self.rr
+        self.rec.log(
+            "world/trajectory/ground_truth",
+            rr.LineStrips3D(
+                [np.asarray(positions_mm, dtype=np.float32)], colors=[GT_COLOR], radii=[0.1]
+            ),
+            static=True,
+        )
+
+    # ---- per frame ----------------------------------------------------------------------
+
+    def set_frame(self, index: int) -> None:
+        if self.enabled:
+            self.rec.set_time("frame", sequence=int(index))
+
+    def log_image(self, image: np.ndarray) -> None:
+        if not self.enabled:
+            return
+        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+        if ok:
+            self.rec.log(
+                "world/camera/image",
+                self.rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg"),
+            )
+
+    def log_features(
+        self,
+        keypoints: np.ndarray,
+        kf_points: np.ndarray | None = None,
+        cur_points: np.ndarray | None = None,
+        inlier_mask: np.ndarray | None = None,
+    ) -> None:
+        """Keypoints of the frame and its matches to the keyframe (pixels)."""
+        if not self.enabled:
+            return
+        rr = self.rr
+        self.rec.log(
+            "world/camera/image/keypoints",
+            rr.Points2D(
+                np.asarray(keypoints, dtype=np.float32), colors=[KEYPOINT_COLOR], radii=[1.0]
+            ),
+        )
+        if kf_points is None or cur_points is None or len(kf_points) == 0:
+            self.rec.log("world/camera/image/matches", rr.Clear(recursive=False))
+            return
+        a = np.asarray(kf_points, dtype=np.float32)
+        b = np.asarray(cur_points, dtype=np.float32)
+        m = np.zeros(len(a), bool) if inlier_mask is None else np.asarray(inlier_mask, bool)
+        idx = np.arange(len(a))
+        if len(idx) > self.max_match_lines:
+            idx = idx[np.linspace(0, len(idx) - 1, self.max_match_lines).astype(int)]
+        strips = np.stack([a[idx], b[idx]], axis=1)
+        colors = np.where(m[idx, None], np.array(INLIER_COLOR), np.array(OUTLIER_COLOR)).astype(
+            np.uint8
+        )
+        self.rec.log(
+            "world/camera/image/matches", rr.LineStrips2D(strips, colors=colors, radii=[0.5])
+        )
+
+    def log_pose(self, T_wc: np.ndarray | None, is_keyframe: bool = False) -> None:
+        """Camera frustum at ``T_wc`` (mm) and the trajectory so far."""
+        if not self.enabled or T_wc is None:
+            return
+        rr = self.rr
+        self.rec.log(
+            "world/camera",
+            rr.Transform3D(
+                translation=T_wc[:3, 3], quaternion=rr.Quaternion(xyzw=_quat_xyzw(T_wc[:3, :3]))
+            ),
+        )
+        self._traj.append(T_wc[:3, 3].astype(np.float32))
+        if len(self._traj) >= 2:
+            self.rec.log(
+                "world/trajectory/estimated",
+                rr.LineStrips3D([np.array(self._traj)], colors=[EST_COLOR], radii=[0.1]),
+            )
+        if is_keyframe:
+            self._kf_pos.append(T_wc[:3, 3].astype(np.float32))
+            self.rec.log(
+                "world/keyframes",
+                rr.Points3D(np.array(self._kf_pos), colors=[EST_COLOR], radii=[0.3]),
+            )
+
+    def replace_trajectory(self, positions_mm: np.ndarray) -> None:
+        """After a refinement: the whole estimated path (N,3) anew."""
+        if not self.enabled:
+            return
+        self._traj = [p.astype(np.float32) for p in np.asarray(positions_mm)]
+        if len(self._traj) >= 2:
+            self.rec.log(
+                "world/trajectory/estimated",
+                self.rr.LineStrips3D([np.array(self._traj)], colors=[EST_COLOR], radii=[0.1]),
+            )
+
+    def log_map(self, points_mm: np.ndarray, colors: np.ndarray | None = None) -> None:
+        if not self.enabled or len(points_mm) == 0:
+            return
+        self.rec.log(
+            "world/map_points",
+            self.rr.Points3D(np.asarray(points_mm, dtype=np.float32), colors=colors, radii=[0.15]),
+        )
+
+    def log_scalars(self, inliers: int, matches: int, times_ms: dict[str, float]) -> None:
+        if not self.enabled:
+            return
+        rr = self.rr
+        self.rec.log("plots/inliers_and_matches/inliers", rr.Scalars(float(inliers)))
+        self.rec.log("plots/inliers_and_matches/matches", rr.Scalars(float(matches)))
+        for k, v in times_ms.items():
+            self.rec.log(f"plots/time_ms/{k}", rr.Scalars(float(v)))
+
+    def log_event(self, text: str) -> None:
+        if self.enabled:
+            self.rec.log("events", self.rr.TextLog(text))
+
+    def close(self) -> None:
+        if self.enabled:
+            self.rec.flush()
+            self.rec.disconnect()  # finalises the file (footer/manifest)
+            self.enabled = False
+
+
+def rrd_entities(path: str | Path) -> dict[str, list[str]]:
+    """Entity paths in an .rrd file -> their component column names (for tests and tools)."""
+    import rerun.chunk as rc
+
+    out: dict[str, set[str]] = {}
+    for chunk in rc.RrdReader(str(path)).stream().to_chunks():
+        cols = out.setdefault(str(chunk.entity_path), set())
+        cols.update(chunk.to_record_batch().schema.names)
+    return {k: sorted(v) for k, v in out.items()}

@@ -1,0 +1,50 @@
+"""``ride-vo run`` through the CLI: outputs, report, quiet mode and clear input errors."""
+
+from __future__ import annotations
+
+import json
+
+from tracker_scene import make_sequence
+
+from ride_vo.cli import main
+
+
+def test_run_cli_tracks_and_reports(tmp_path, capsys):
+    root, _ = make_sequence(tmp_path / "seq", n_frames=6)
+    out = tmp_path / "out"
+    rc = main(
+        ["run", str(root), "-o", str(out), "--features", "orb", "--frames", "1:5", "--no-record"]
+    )
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "ride-vo run: seq" in text and "ATE" in text and "keyframes" in text
+    s = json.loads((out / "summary.json").read_text())
+    assert s["frames_processed"] == 4 and s["frames_posed"] == 4
+    assert "ate_se3_rmse_mm" in s["accuracy"] and "rpe_trans_pct" in s["accuracy"]
+    assert not (out / "run.rrd").exists()
+
+
+def test_run_cli_quiet_and_config(tmp_path, capsys):
+    root, _ = make_sequence(tmp_path / "seq", n_frames=3)
+    cfg = tmp_path / "c.json"
+    cfg.write_text(json.dumps({"preset": "fast", "features": "orb", "record": False}))
+    rc = main(["run", str(root), "-o", str(tmp_path / "o"), "--config", str(cfg), "-q"])
+    assert rc == 0
+    assert capsys.readouterr().out == ""
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["config"]["refine"] is False and s["features"]["name"] == "orb"
+
+
+def test_run_cli_bad_input_is_one_line_error(tmp_path, capsys):
+    rc = main(["run", str(tmp_path / "missing"), "-o", str(tmp_path / "o")])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "ride-vo run: error:" in err and "missing" in err and "Traceback" not in err
+    (tmp_path / "seq").mkdir()
+    rc = main(["run", str(tmp_path / "seq"), "--frames", "x"])
+    assert rc == 2
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    root, _ = make_sequence(tmp_path / "s2", n_frames=2)
+    rc = main(["run", str(root), "--config", str(bad), "-o", str(tmp_path / "o2")])
+    assert rc == 2 and "cannot parse config" in capsys.readouterr().err

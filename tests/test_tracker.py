@@ -1,0 +1,144 @@
+"""End-to-end tracker runs on tiny rendered stereo sequences with known poses."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from tracker_scene import make_sequence
+
+from ride_vo import outputs
+from ride_vo.datasets import open_sequence
+from ride_vo.datasets.conventions import read_tum
+from ride_vo.errors import InputError
+from ride_vo.tracker import (
+    PRESETS,
+    TrackerConfig,
+    image_problem,
+    load_config,
+    parse_frames,
+    preset,
+    track,
+)
+
+
+@pytest.fixture(scope="module")
+def clean_run(tmp_path_factory):
+    root, truth = make_sequence(tmp_path_factory.mktemp("seq") / "clean", n_frames=8)
+    out = tmp_path_factory.mktemp("out") / "clean"
+    res = track(open_sequence(root), TrackerConfig(features="sift", max_keypoints=800), out)
+    return root, truth, out, res
+
+
+@pytest.fixture(scope="module")
+def broken_run(tmp_path_factory):
+    root, truth = make_sequence(
+        tmp_path_factory.mktemp("seq") / "broken", n_frames=8, black=(3,), corrupt=(5,)
+    )
+    out = tmp_path_factory.mktemp("out") / "broken"
+    res = track(
+        open_sequence(root), TrackerConfig(features="orb", max_keypoints=1000, record=False), out
+    )
+    return root, truth, out, res
+
+
+def test_run_writes_all_outputs(clean_run):
+    _, truth, out, res = clean_run
+    for name in (
+        outputs.TRAJECTORY,
+        outputs.KEYFRAMES,
+        outputs.POINTS,
+        outputs.SUMMARY,
+        outputs.RECORDING,
+    ):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    stamps, T = read_tum(out / outputs.TRAJECTORY)  # metres on disk -> mm
+    assert len(stamps) == len(truth) == res.summary["frames_posed"]
+    kst, _ = read_tum(out / outputs.KEYFRAMES)
+    assert 1 <= len(kst) == res.summary["keyframes"]
+    pts = outputs.read_ply_points(out / outputs.POINTS)
+    assert len(pts) == res.summary["map_points"] > 100
+    # map points lie on the rendered surface, ~44-58 mm in front of the first camera
+    assert 40 < np.median(pts[:, 2]) < 60
+    s = json.loads((out / outputs.SUMMARY).read_text())
+    assert s["status"] == "finished" and s["n_segments"] == 1 and s["tracking_losses"] == 0
+    assert s["features"]["name"] == "sift"
+    for stage in ("read", "rectify", "features", "matching", "pose", "depth", "record"):
+        assert stage in s["ms_per_frame"]
+    assert s["fps"] > 0
+
+
+def test_trajectory_is_metric_and_accurate(clean_run):
+    _, truth, out, res = clean_run
+    _, T = read_tum(out / outputs.TRAJECTORY)
+    # world = first camera: compare with ground truth expressed the same way
+    rel_truth = np.linalg.inv(truth[0]) @ truth
+    err = np.linalg.norm(T[:, :3, 3] - rel_truth[:, :3, 3], axis=1)
+    path = np.linalg.norm(np.diff(rel_truth[:, :3, 3], axis=0), axis=1).sum()
+    assert err.max() < 0.05 * path, (err, path)  # metric scale from stereo, no alignment
+    acc = res.summary["accuracy"]
+    assert acc["n_poses"] == len(truth)
+    assert acc["ate_se3_rmse_mm"] < 0.03 * acc["path_length_mm"]
+    assert 0.9 < acc["sim3_scale"] < 1.1
+
+
+def test_black_and_corrupt_frames_are_recorded_and_tracking_goes_on(broken_run):
+    _, truth, out, res = broken_run
+    s = res.summary
+    assert [f["frame"] for f in s["lost_frames"]] == [3]
+    assert "black" in s["lost_frames"][0]["reason"]
+    assert [f["frame"] for f in s["skipped_frames"]] == [5]
+    stamps, _ = read_tum(out / outputs.TRAJECTORY)
+    assert len(stamps) == len(truth) - 2  # every other frame has a pose
+    statuses = {r.index: r.status for r in res.frames}
+    assert statuses[3] == "lost" and statuses[5] == "skipped"
+    assert statuses[4] in ("tracked", "keyframe") and statuses[7] in ("tracked", "keyframe")
+
+
+def test_lost_tracking_starts_a_new_segment(tmp_path):
+    # two unrelated scenes back to back: the second cannot be tracked from the first
+    a, _ = make_sequence(tmp_path / "a", n_frames=3, seed=1)
+    b, _ = make_sequence(tmp_path / "b", n_frames=3, seed=7)
+    for side in ("left", "right"):
+        for k, p in enumerate(sorted((b / side).iterdir())):
+            p.rename(a / side / f"frame_{10 + k:04d}.png")
+    (a / "groundtruth.txt").unlink()
+    (a / "times.txt").unlink()
+    res = track(
+        open_sequence(a),
+        TrackerConfig(features="orb", record=False, refine=False),
+        tmp_path / "out",
+    )
+    s = res.summary
+    assert s["n_segments"] == 2 and s["tracking_losses"] == 1
+    assert s["segments"][1]["start_frame"] == 3
+    assert s["frames_posed"] == 6  # nothing solved was dropped
+
+
+def test_config_presets_files_and_frame_ranges(tmp_path):
+    assert set(PRESETS) >= {"default", "fast", "accurate"}
+    assert preset("fast").refine is False
+    f = tmp_path / "cfg.json"
+    f.write_text(json.dumps({"preset": "fast", "min_inliers": 33}))
+    c = load_config(f)
+    assert c.min_inliers == 33 and c.max_keypoints == PRESETS["fast"]["max_keypoints"]
+    f.write_text(json.dumps({"no_such_key": 1}))
+    with pytest.raises(InputError, match="no_such_key"):
+        load_config(f)
+    assert parse_frames("2:5", 10) == range(2, 5)
+    assert parse_frames(":3", 10) == range(0, 3)
+    assert parse_frames(None, 4) == range(4)
+    with pytest.raises(InputError):
+        parse_frames("5:2", 10)
+    with pytest.raises(InputError):
+        parse_frames("a:b", 10)
+
+
+def test_image_checks():
+    cfg = TrackerConfig()
+    rng = np.random.default_rng(0)
+    textured = (rng.random((64, 80)) * 255).astype(np.uint8)
+    assert image_problem(textured, cfg) == ""
+    assert image_problem(np.zeros((64, 80), np.uint8), cfg) == "black frame"
+    assert image_problem(np.full((64, 80), 128, np.uint8), cfg) == "flat frame"
