@@ -113,6 +113,25 @@ def test_mono_bad_inputs(tmp_path):
         open_sequence(tmp_path / "junk.mp4", focal_px=50)
 
 
+def test_damaged_video_frame_is_skipped_not_fatal(tmp_path, caplog):
+    v = tmp_path / "clip.mp4"
+    vw = cv2.VideoWriter(str(v), cv2.VideoWriter_fourcc(*"mp4v"), 25, (64, 96))
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        vw.write(rng.integers(0, 255, (96, 64, 3), dtype=np.uint8))
+    vw.release()
+    data = bytearray(v.read_bytes())
+    mid = len(data) // 2
+    data[mid : mid + 3000] = bytes(3000)  # zero a stretch inside the frame data
+    v.write_bytes(bytes(data))
+    seq = open_sequence(v, focal_px=50)
+    assert len(seq) == 10
+    good = [f.index for f in seq]
+    assert seq.skipped and "does not decode" in next(iter(seq.skipped.values()))
+    assert sorted(good + list(seq.skipped)) == list(range(10)) and len(good) >= 5
+    assert "skipped" in caplog.text
+
+
 @pytest.mark.shared_data
 def test_real_laparoscopy_frames_and_video(shared_data: Path):
     d = shared_data / "laparoscopy_cholecystectomy"

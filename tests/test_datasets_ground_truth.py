@@ -1,0 +1,74 @@
+"""Ground-truth TUM files: unit inference, header frame rule, association."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ride_vo.datasets.conventions import write_tum
+from ride_vo.datasets.ground_truth import (
+    associate_by_frame_number,
+    associate_by_timestamp,
+    read_ground_truth,
+)
+from ride_vo.errors import InputError
+
+
+def poses(n: int) -> np.ndarray:
+    T = np.stack([np.eye(4)] * n)
+    T[:, 0, 3] = np.arange(n) * 2.0  # mm
+    return T
+
+
+def test_units(tmp_path):
+    write_tum(tmp_path / "a.txt", np.arange(3) * 0.1, poses(3))  # metres on disk
+    gt = read_ground_truth(tmp_path / "a.txt")
+    assert not gt.unit_mm and gt.T_wc[2, 0, 3] == pytest.approx(4.0)
+    write_tum(tmp_path / "b_mm.txt", np.arange(3) * 0.1, poses(3), unit_mm=True)
+    assert read_ground_truth(tmp_path / "b_mm.txt").T_wc[2, 0, 3] == pytest.approx(4.0)
+    write_tum(
+        tmp_path / "c.txt",
+        np.arange(3) * 0.1,
+        poses(3),
+        unit_mm=True,
+        header="translation unit: mm",
+    )
+    assert read_ground_truth(tmp_path / "c.txt").unit_mm
+    write_tum(tmp_path / "d_mm.txt", np.arange(3) * 0.1, poses(3), header="unit: m")
+    assert not read_ground_truth(tmp_path / "d_mm.txt").unit_mm  # the header wins
+    assert read_ground_truth(tmp_path / "c.txt", unit_mm=False).T_wc[2, 0, 3] == pytest.approx(
+        0.004
+    )
+
+
+def test_frame_rule_and_association(tmp_path):
+    write_tum(
+        tmp_path / "g.txt",
+        np.array([0.0, 0.2, 0.4]),
+        poses(3),
+        header="timestamp = (frame_index-1)*0.2 s (5 fps)",
+    )
+    gt = read_ground_truth(tmp_path / "g.txt")
+    assert gt.frame_offset == 1 and gt.frame_step_s == 0.2
+    np.testing.assert_array_equal(gt.frame_numbers(), [1, 2, 3])
+    got = associate_by_frame_number(gt, [3, 4, 1])
+    assert sorted(got) == [0, 2]
+    np.testing.assert_allclose(got[0], poses(3)[2])
+    with pytest.raises(InputError, match="match none"):
+        associate_by_frame_number(gt, [7, 8])
+    got = associate_by_timestamp(gt, np.arange(6) * 0.1)  # tolerance: half of 0.1 s
+    assert sorted(got) == [0, 2, 4]
+    np.testing.assert_allclose(got[4], poses(3)[2])
+    with pytest.raises(InputError, match="no timestamp within"):
+        associate_by_timestamp(gt, np.array([100.0, 100.2]))
+
+
+def test_bad_files(tmp_path):
+    with pytest.raises(InputError, match="file not found"):
+        read_ground_truth(tmp_path / "none.txt")
+    (tmp_path / "e.txt").write_text("# only a header\n")
+    with pytest.raises(InputError, match="no poses"):
+        read_ground_truth(tmp_path / "e.txt")
+    (tmp_path / "f.txt").write_text("0 1 2 3\n")
+    with pytest.raises(InputError, match="f.txt:1: TUM rows need 8 columns"):
+        read_ground_truth(tmp_path / "f.txt")
