@@ -36,9 +36,9 @@ def test_units(tmp_path):
     assert read_ground_truth(tmp_path / "c.txt").unit_mm
     write_tum(tmp_path / "d_mm.txt", np.arange(3) * 0.1, poses(3), header="unit: m")
     assert not read_ground_truth(tmp_path / "d_mm.txt").unit_mm  # the header wins
-    assert read_ground_truth(tmp_path / "c.txt", unit_mm=False).T_wc[2, 0, 3] == pytest.approx(
-        0.004
-    )
+    # an explicit unit overrides the header: the 4.0 on disk read as metres
+    c_as_m = read_ground_truth(tmp_path / "c.txt", unit_mm=False)
+    assert c_as_m.T_wc[2, 0, 3] == pytest.approx(4000.0)
 
 
 def test_frame_rule_and_association(tmp_path):
