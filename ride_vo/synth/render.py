@@ -1,0 +1,469 @@
+"""Render endoscopy-like stereo sequences with exact depth, poses and correspondences.
+
+Frames and units: poses are camera-to-world ``T_wc`` 4x4 in mm, where the *world* is the
+first frame's left camera (so ``T_wc[0] = I``); cameras are x right, y down, z forward;
+depth is z-depth along the optical axis in mm; pixel coordinates (x, y) with (0, 0) at the
+centre of the top-left pixel (OpenCV). Internally the scene lives in a *tissue* frame
+(z into the tissue); ``Scene.T_world_tissue`` links the two.
+
+Every pixel is ray-cast against the bilinear height field of :mod:`ride_vo.synth.surface`
+(a coarse march to bracket the first crossing, then safeguarded Newton in float64), so
+the depth of each pixel is the exact distance to the continuous ground-truth surface
+(|residual| < 1e-6 mm) and ``surface_point`` / ``project`` / ``raycast`` give exact
+correspondences between any two views and times.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from ride_vo.datasets.base import StereoCalibration
+from ride_vo.synth.camera import MOTIONS, camera_path, make_calibration
+from ride_vo.synth.surface import HeightGrid, Surface
+from ride_vo.synth.texture import Texture, make_texture
+
+DEFORMS = ("none", "breathing")
+CAMERAS = ("left", "right")
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """What to render. Same config (seed included) -> bit-identical output.
+
+    ``size`` is (width, height) px; ``fps`` sets the timestamps (s) and the breathing
+    clock; ``breathing_mm`` is the peak tissue displacement along the tissue normal,
+    ``breathing_period_s`` its period. ``noise`` and ``blur_px`` scale the sensor model
+    (0 switches it off), ``specular`` the strength of the wet highlights.
+    """
+
+    frames: int = 100
+    size: tuple[int, int] = (640, 512)
+    seed: int = 0
+    motion: str = "gentle"
+    deform: str = "none"
+    distortion: bool = False
+    baseline_mm: float = 4.2
+    fps: float = 5.0
+    breathing_mm: float = 2.5
+    breathing_period_s: float = 4.0
+    noise: float = 1.0
+    blur_px: float = 0.6
+    specular: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.motion not in MOTIONS:
+            raise ValueError(f"motion must be one of {MOTIONS}, not {self.motion!r}")
+        if self.deform not in DEFORMS:
+            raise ValueError(f"deform must be one of {DEFORMS}, not {self.deform!r}")
+        if self.frames < 1:
+            raise ValueError("frames must be >= 1")
+        w, h = self.size
+        if w < 16 or h < 16:
+            raise ValueError(f"image size {w}x{h} is too small (16x16 at least)")
+
+
+@dataclass
+class SynthFrame:
+    """One rendered stereo frame.
+
+    ``left``/``right``: uint8 BGR images; ``depth_left``/``depth_right``: float32 z-depth
+    (mm) of each camera, NaN where the ray hits nothing; ``uv_left``/``uv_right``: float32
+    (H, W, 2) material coordinates (mm) of the surface point seen at each pixel (NaN where
+    none), the labels :meth:`Scene.surface_point` takes; ``T_wc``: left camera-to-world (mm).
+    """
+
+    index: int
+    timestamp: float
+    left: np.ndarray
+    right: np.ndarray
+    depth_left: np.ndarray
+    depth_right: np.ndarray
+    uv_left: np.ndarray
+    uv_right: np.ndarray
+    T_wc: np.ndarray
+    meta: dict = field(default_factory=dict)
+
+
+def _inv(T: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    R = T[:3, :3]
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ T[:3, 3]
+    return out
+
+
+class Scene:
+    """A random tissue scene, stereo rig and camera path built from a :class:`SynthConfig`.
+
+    Building it takes a few seconds at 640x512 (texture painting); smaller images use a
+    coarser texture and height grid (the same seed at another size is another scene).
+    """
+
+    def __init__(self, cfg: SynthConfig):
+        self.cfg = cfg
+        w, h = cfg.size
+        ss = np.random.SeedSequence(int(cfg.seed))
+        r_surface, r_texture, r_path, self._noise_seq = (
+            np.random.default_rng(s) for s in ss.spawn(4)
+        )
+        detail = float(np.clip(640.0 / w, 1.0, 4.0))
+        self.surface = Surface(r_surface, half=160.0, step=0.25 * detail)
+        self.texture: Texture = make_texture(
+            r_texture, half=160.0, texel=0.1 * detail, bump_texel=0.2 * detail
+        )
+        self.calibration: StereoCalibration = make_calibration(
+            cfg.size, cfg.baseline_mm, cfg.distortion
+        )
+        smooth = cv2.GaussianBlur(
+            self.surface.h0.astype(np.float32), (0, 0), 12.0 / self.surface.step
+        ).astype(np.float64)
+        smooth_grid = HeightGrid(smooth, smooth.astype(np.float32), None, None, 0.0, 0.0)
+
+        def target_height(u: float, v: float) -> float:
+            return float(self.surface.height_exact(smooth_grid, np.array([u]), np.array([v]))[0][0])
+
+        self._T_tissue_cam = camera_path(r_path, cfg.frames, cfg.motion, target_height)
+        self.T_tissue_world = self._T_tissue_cam[0].copy()
+        self.T_world_tissue = _inv(self.T_tissue_world)
+        # right camera in the left camera's frame: x_r = R x_l + T  =>  T_left_right = inv([R|T])
+        T_rl = np.eye(4)
+        T_rl[:3, :3] = self.calibration.R
+        T_rl[:3, 3] = self.calibration.T
+        self._T_left_right = _inv(T_rl)
+        self._rays = {cam: self._pixel_rays(cam) for cam in CAMERAS}
+        self._vignette = self._vignetting()
+        self._grids: dict[int, HeightGrid] = {}
+
+    # ---- time and poses --------------------------------------------------------------
+    @property
+    def frames(self) -> int:
+        return self.cfg.frames
+
+    def timestamp(self, frame: int) -> float:
+        """Seconds since the first frame."""
+        return frame / self.cfg.fps
+
+    def breathing(self, frame: int) -> float:
+        """Breathing displacement scale b(t) (mm at g = 1); 0 at frame 0."""
+        if self.cfg.deform == "none":
+            return 0.0
+        t = self.timestamp(frame)
+        return self.cfg.breathing_mm * float(np.sin(np.pi * t / self.cfg.breathing_period_s) ** 2)
+
+    @property
+    def T_wc(self) -> np.ndarray:
+        """Left camera-to-world poses (frames, 4, 4), mm; world = frame 0's left camera."""
+        return np.einsum("ij,njk->nik", self.T_world_tissue, self._T_tissue_cam)
+
+    def camera_pose(self, frame: int, cam: str = "left") -> np.ndarray:
+        """Camera-to-world pose (mm) of the left or right camera at ``frame``."""
+        T = self.T_world_tissue @ self._T_tissue_cam[frame]
+        return T @ self._T_left_right if cam == "right" else T
+
+    def _tissue_pose(self, frame: int, cam: str) -> np.ndarray:
+        T = self._T_tissue_cam[frame]
+        return T @ self._T_left_right if cam == "right" else T
+
+    def grid(self, frame: int) -> HeightGrid:
+        b = self.breathing(frame)
+        key = 0 if b == 0.0 else frame
+        if key not in self._grids:
+            if len(self._grids) > 4:
+                self._grids.pop(next(k for k in self._grids if k != 0))
+            self._grids[key] = self.surface.grid(b)
+        return self._grids[key]
+
+    # ---- geometry API ---------------------------------------------------------------
+    def surface_point(self, frame: int, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """World position (N, 3) mm at ``frame`` of the material points labelled (u, v) mm.
+
+        Material labels come from ``SynthFrame.uv_left``/``uv_right`` or :meth:`raycast`;
+        under breathing the same label moves, and this is its exact trajectory.
+        """
+        u = np.asarray(u, np.float64).ravel()
+        v = np.asarray(v, np.float64).ravel()
+        h, _, _ = self.surface.height_exact(self.grid(frame), u, v)
+        P = np.stack([u, v, h, np.ones_like(u)], 0)
+        return (self.T_world_tissue @ P)[:3].T
+
+    def project(
+        self, frame: int, X_world: np.ndarray, cam: str = "left"
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Project world points (N, 3) mm -> pixels (N, 2) and z-depth (N,) mm in ``cam``.
+
+        Includes lens distortion when the config has it. Points behind the camera get NaN.
+        """
+        X = np.asarray(X_world, np.float64).reshape(-1, 3)
+        T_cw = _inv(self.camera_pose(frame, cam))
+        Xc = X @ T_cw[:3, :3].T + T_cw[:3, 3]
+        z = Xc[:, 2]
+        K, D = self._KD(cam)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xn = Xc[:, 0] / z
+            yn = Xc[:, 1] / z
+        if np.any(D != 0):
+            xn, yn = _distort(xn, yn, D)
+        px = np.stack([K[0, 0] * xn + K[0, 2], K[1, 1] * yn + K[1, 2]], 1)
+        px[z <= 0] = np.nan
+        return px, z
+
+    def raycast(
+        self, frame: int, pixels: np.ndarray, cam: str = "left"
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """First surface hit along the rays of ``pixels`` (N, 2) of ``cam`` at ``frame``.
+
+        Returns material labels (N, 2) mm and z-depth (N,) mm; NaN where nothing is hit.
+        """
+        pix = np.asarray(pixels, np.float64).reshape(-1, 2)
+        rays = self._rays_for(cam, pix)
+        uv, t, _ = self._cast(frame, cam, rays)
+        return uv, t
+
+    # ---- rendering ------------------------------------------------------------------
+    def render(self, frame: int) -> SynthFrame:
+        """Render stereo frame ``frame`` (0-based)."""
+        w, h = self.cfg.size
+        out = {}
+        lin = {}
+        for cam in CAMERAS:
+            uv, t, P = self._cast(frame, cam, self._rays[cam])
+            lin[cam] = self._shade(frame, cam, uv, t, P).reshape(h, w, 3)
+            out[cam] = (uv.reshape(h, w, 2).astype(np.float32), t.reshape(h, w).astype(np.float32))
+        # auto-exposure shared by both cameras (as one endoscope's sensor pair)
+        ref = lin["left"].mean(axis=2)
+        ref = ref[np.isfinite(ref) & (ref > 0)]
+        gain = 0.2 / max(float(np.percentile(ref, 70)) if ref.size else 1.0, 1e-6)
+        images = {}
+        for ci, cam in enumerate(CAMERAS):
+            images[cam] = self._sensor(lin[cam] * gain, frame, ci)
+        return SynthFrame(
+            index=frame,
+            timestamp=self.timestamp(frame),
+            left=images["left"],
+            right=images["right"],
+            depth_left=out["left"][1],
+            depth_right=out["right"][1],
+            uv_left=out["left"][0],
+            uv_right=out["right"][0],
+            T_wc=self.camera_pose(frame, "left"),
+            meta={"breathing_mm": self.breathing(frame), "exposure": gain},
+        )
+
+    # ---- internals ------------------------------------------------------------------
+    def _KD(self, cam: str) -> tuple[np.ndarray, np.ndarray]:
+        c = self.calibration
+        if cam == "left":
+            return c.K_left, np.asarray(c.D_left, np.float64).ravel()
+        return c.K_right, np.asarray(c.D_right, np.float64).ravel()
+
+    def _rays_for(self, cam: str, pix: np.ndarray) -> np.ndarray:
+        """Camera-frame rays (N, 3) with z = 1 (so the ray parameter is z-depth)."""
+        K, D = self._KD(cam)
+        if np.any(D != 0):
+            und = cv2.undistortPointsIter(
+                pix.reshape(-1, 1, 2).astype(np.float64),
+                K,
+                D,
+                None,
+                None,
+                (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12),
+            ).reshape(-1, 2)
+            xn, yn = und[:, 0], und[:, 1]
+        else:
+            xn = (pix[:, 0] - K[0, 2]) / K[0, 0]
+            yn = (pix[:, 1] - K[1, 2]) / K[1, 1]
+        return np.stack([xn, yn, np.ones_like(xn)], 1)
+
+    def _pixel_rays(self, cam: str) -> np.ndarray:
+        w, h = self.cfg.size
+        xs, ys = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        return self._rays_for(cam, np.stack([xs.ravel(), ys.ravel()], 1))
+
+    def _vignetting(self) -> np.ndarray:
+        w, h = self.cfg.size
+        K = self.calibration.K_left
+        xs, ys = np.meshgrid(np.arange(w) - K[0, 2], np.arange(h) - K[1, 2])
+        r = np.hypot(xs / (w / 2), ys / (h / 2)) / np.sqrt(2)  # 1 at the corners
+        cos_a = K[0, 0] / np.sqrt(K[0, 0] ** 2 + xs**2 + ys**2)
+        return (cos_a**4 * np.clip(1 - 0.85 * r**2.0, 0.05, 1)).ravel()
+
+    def _cast(
+        self, frame: int, cam: str, rays_cam: np.ndarray, coarse_steps: int = 24
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Ray-cast camera rays (N, 3), z = 1 -> (uv (N, 2), depth (N,), hit points (N, 3))."""
+        grid = self.grid(frame)
+        S = self.surface
+        T = self._tissue_pose(frame, cam)
+        o = T[:3, 3]
+        d = rays_cam @ T[:3, :3].T  # tissue-frame ray directions (not unit: t is z-depth)
+        dz = d[:, 2]
+        ok = dz > 1e-3
+        dzs = np.where(ok, dz, 1.0)
+        t0 = np.maximum((grid.zmin - 1e-3 - o[2]) / dzs, 1e-3)
+        t1 = np.maximum((grid.zmax + 1e-3 - o[2]) / dzs, t0 + 1e-3)
+        # coarse march (float32 lookups) for the first sign change of G = z(t) - h(t)
+        ox = np.float32((o[0] + S.half) / S.step)
+        oy = np.float32((o[1] + S.half) / S.step)
+        sx = (d[:, 0] / S.step).astype(np.float32)
+        sy = (d[:, 1] / S.step).astype(np.float32)
+        dz32 = dz.astype(np.float32)
+        t0_32 = t0.astype(np.float32)
+        step32 = ((t1 - t0) / coarse_steps).astype(np.float32)
+        n = rays_cam.shape[0]
+        first = np.full(n, coarse_steps, np.int16)
+        for k in range(coarse_steps, 0, -1):  # backwards: the last write is the first hit
+            tk = t0_32 + step32 * np.float32(k)
+            G = np.float32(o[2]) + tk * dz32 - _sample(grid.h32, ox + tk * sx, oy + tk * sy)
+            first[G >= 0] = k
+        dt = (t1 - t0) / coarse_steps
+        margin = 0.05 + 0.02 * dt  # float32 lookups are good to ~0.03 mm
+        ta = t0 + (first - 1) * dt - margin
+        tb = t0 + first * dt + margin
+        t, hit = self._refine(grid, o, d, np.maximum(ta, t0), np.minimum(tb, t1), dt, t0, t1)
+        hit &= ok
+        P = o + t[:, None] * d
+        t = np.where(hit, t, np.nan)
+        P[~hit] = np.nan
+        return P[:, :2].copy(), t, P
+
+    def _refine(self, grid, o, d, ta, tb, dt, t0, t1):
+        """Safeguarded Newton on G(t) = z(t) - h(x(t), y(t)) in float64, per ray.
+
+        Starts from the coarse bracket [ta, tb]; works on the not-yet-converged rays only.
+        Returns (t, converged) with |G(t)| < 1e-6 mm where converged.
+        """
+        S = self.surface
+
+        def G_exact(idx, t):
+            dd = d[idx]
+            h, hx, hy = S.height_exact(grid, o[0] + t * dd[:, 0], o[1] + t * dd[:, 1])
+            return o[2] + t * dd[:, 2] - h, dd[:, 2] - hx * dd[:, 0] - hy * dd[:, 1]
+
+        t = 0.5 * (ta + tb)
+        Gbest = np.full(t.shape, np.inf)
+        tbest = t.copy()
+        active = np.arange(d.shape[0])
+        for it in range(60):
+            if active.size == 0:
+                break
+            if it == 30:  # slow path for the few rays whose coarse bracket missed the root
+                slow = active
+                ta[slow] = np.maximum(ta[slow] - dt[slow], t0[slow])
+                tb[slow] = np.minimum(tb[slow] + dt[slow], t1[slow])
+                t[slow] = 0.5 * (ta[slow] + tb[slow])
+            ti = t[active]
+            G, dG = G_exact(active, ti)
+            aG = np.abs(G)
+            better = aG < Gbest[active]
+            Gbest[active[better]] = aG[better]
+            tbest[active[better]] = ti[better]
+            neg = G < 0
+            a = np.where(neg, ti, ta[active])
+            b = np.where(neg, tb[active], ti)
+            ta[active] = a
+            tb[active] = b
+            with np.errstate(divide="ignore", invalid="ignore"):
+                tn = ti - G / dG
+            inside = (dG > 0) & (tn >= a) & (tn <= b)
+            t[active] = np.where(inside, tn, 0.5 * (a + b))
+            active = active[(aG >= 1e-10) & (b - a > 1e-13)]
+        return tbest, Gbest < 1e-6
+
+    def _shade(
+        self, frame: int, cam: str, uv: np.ndarray, depth: np.ndarray, P: np.ndarray
+    ) -> np.ndarray:
+        """Linear BGR radiance (N, 3) of the hit points seen from ``cam``."""
+        grid = self.grid(frame)
+        S, tex = self.surface, self.texture
+        hit = np.isfinite(depth)
+        u = np.where(hit, uv[:, 0], 0.0)
+        v = np.where(hit, uv[:, 1], 0.0)
+        gx_, gy_ = S.to_grid_coords(u, v)
+        gx = _sample(grid.gx32, gx_, gy_)
+        gy = _sample(grid.gy32, gx_, gy_)
+        bx = (u + tex.half) / tex.bump_texel
+        by = (v + tex.half) / tex.bump_texel
+        gx = gx + _sample(tex.bump_gx, bx, by)
+        gy = gy + _sample(tex.bump_gy, bx, by)
+        nrm = np.stack([gx, gy, -np.ones_like(gx)], 1)
+        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+        ax = (u + tex.half) / tex.texel
+        ay = (v + tex.half) / tex.texel
+        alb = _sample(tex.albedo, ax, ay).astype(np.float32) / 255.0
+        alb = alb**2.2
+        Tl = self._tissue_pose(frame, "left")
+        light = Tl[:3, :3] @ np.array([self.cfg.baseline_mm / 2, 0.0, 0.0]) + Tl[:3, 3]
+        axis = Tl[:3, 2]
+        eye = self._tissue_pose(frame, cam)[:3, 3]
+        Pp = np.where(hit[:, None], P, 0.0)
+        L = light - Pp
+        r2 = np.maximum(np.einsum("ij,ij->i", L, L), 1.0)
+        L /= np.sqrt(r2)[:, None]
+        V = eye - Pp
+        V /= np.maximum(np.linalg.norm(V, axis=1, keepdims=True), 1e-9)
+        ndl = np.einsum("ij,ij->i", nrm, L)
+        wrap = np.clip((ndl + 0.1) / 1.1, 0, 1) ** 1.5
+        Hh = L + V
+        Hh /= np.maximum(np.linalg.norm(Hh, axis=1, keepdims=True), 1e-9)
+        ndh = np.clip(np.einsum("ij,ij->i", nrm, Hh), 0, 1)
+        spec = self.cfg.specular * (1.6 * ndh**300 + 0.12 * ndh**30) * (ndl > 0)
+        cone = np.clip(-(L @ axis), 0, 1) ** 3
+        E = cone * (60.0**2 / r2)
+        lin = E[:, None] * (alb * (0.9 * wrap + 0.06)[:, None] + spec[:, None])
+        lin *= self._vignette[:, None]
+        lin[~hit] = 0.0
+        return lin.astype(np.float32)
+
+    def _sensor(self, lin: np.ndarray, frame: int, cam_index: int) -> np.ndarray:
+        """Linear radiance (exposed) -> uint8 BGR with gamma, blur and sensor noise."""
+        img = np.clip(lin, 0, None)
+        img = img / (1 + 0.25 * img)  # soft shoulder before clipping
+        img = np.clip(img * 1.25, 0, 1) ** (1 / 2.2)
+        if self.cfg.blur_px > 0:
+            img = cv2.GaussianBlur(img, (0, 0), self.cfg.blur_px)
+        if self.cfg.noise > 0:
+            seq = np.random.SeedSequence([int(self.cfg.seed), 7919, int(frame), cam_index])
+            rng = np.random.default_rng(seq)
+            sigma = self.cfg.noise * (0.004 + 0.012 * np.sqrt(img))
+            img = img + sigma * rng.standard_normal(img.shape, dtype=np.float32)
+        return np.clip(img * 255 + 0.5, 0, 255).astype(np.uint8)
+
+
+def _distort(xn: np.ndarray, yn: np.ndarray, D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """OpenCV's radial-tangential model (k1, k2, p1, p2, k3) on normalised coordinates."""
+    k1, k2, p1, p2, k3 = (list(D) + [0.0] * 5)[:5]
+    r2 = xn * xn + yn * yn
+    radial = 1 + k1 * r2 + k2 * r2 * r2 + k3 * r2**3
+    xd = xn * radial + 2 * p1 * xn * yn + p2 * (r2 + 2 * xn * xn)
+    yd = yn * radial + p1 * (r2 + 2 * yn * yn) + 2 * p2 * xn * yn
+    return xd, yd
+
+
+def _sample(img: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:
+    """cv2.remap of ``img`` at flat coordinate arrays (any length) -> (N,) or (N, C)."""
+    n = mx.size
+    width = 1024
+    rows = max(1, -(-n // width))
+    pad = rows * width - n
+    fx = np.asarray(mx, np.float32).ravel()
+    fy = np.asarray(my, np.float32).ravel()
+    if pad:
+        fx = np.pad(fx, (0, pad))
+        fy = np.pad(fy, (0, pad))
+    fx = fx.reshape(rows, width)
+    fy = fy.reshape(rows, width)
+    out = cv2.remap(img, fx, fy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    if out.ndim == 2:
+        return out.ravel()[:n]
+    return out.reshape(rows * width, -1)[:n]
+
+
+def render_sequence(cfg: SynthConfig, scene: Scene | None = None) -> Iterator[SynthFrame]:
+    """Yield the rendered frames of ``cfg`` in order (builds the :class:`Scene` if needed)."""
+    scene = scene or Scene(cfg)
+    for k in range(cfg.frames):
+        yield scene.render(k)
