@@ -128,3 +128,36 @@ def test_point_cloud_overlap():
     T1 = np.eye(4)
     T1[:3, :3] = Rotation.from_euler("y", 180, degrees=True).as_matrix()
     assert P.point_cloud_overlap(pts, T0, T1, K, (140, 104)) == 0.0
+
+
+def test_resize_view_scales_intrinsics_with_pixel_centres():
+    img = np.zeros((1024, 1280), np.uint8)
+    Kf = np.array([[1024.0, 0, 639.5], [0, 1024.0, 511.5], [0, 0, 1]])
+    small, Ks = P.resize_view(img, Kf, (640, 512))
+    assert small.shape == (512, 640)
+    assert np.allclose(Ks, [[512.0, 0, 319.5], [0, 512.0, 255.5], [0, 0, 1]])
+
+
+def test_keyframe_pairs_sample_by_point_cloud_overlap():
+    from types import SimpleNamespace
+
+    Kf = np.array([[100.0, 0, 63.5], [0, 100.0, 47.5], [0, 0, 1]])
+    depth = np.full((96, 128), 50.0)
+    depth[:4] = np.nan  # unknown depth is ignored
+
+    def load(i):
+        T = np.eye(4)
+        T[0, 3] = 1.5 * i  # slides sideways: overlap falls with the distance in frames
+        return SimpleNamespace(index=i, left=np.zeros((96, 128), np.uint8), depth_mm=depth, T_wc=T)
+
+    pairs = P.keyframe_pairs(load, 30, Kf, None, every=10, size=(64, 48), step_px=4)
+    assert pairs
+    # 1.5 mm at 50 mm depth moves the image 3 px of 128: overlap = 1 - 3 d / 128
+    for p in pairs:
+        i, j = p.meta["frames"]
+        o = 1 - 3 * (j - i) / 128
+        assert 0.40 - 0.03 <= o <= 0.95 + 0.03
+        assert 1 - 3 * j / 128 >= 0.5 - 0.03  # both frames overlap frame 0 by half
+        assert np.allclose(p.t, [-1.5 * (j - i), 0, 0]) and np.allclose(p.R, np.eye(3))
+        assert p.image0.shape == (48, 64)
+    assert {p.meta["frames"][0] for p in pairs} <= {0, 10, 20}

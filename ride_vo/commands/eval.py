@@ -69,14 +69,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     _methods_args(p, ["sift", "orb", "akaze"], ["mnn"])
 
     p = sub.add_parser("pose", help="relative pose AUC (stereo, temporal and rolled pairs)")
-    p.add_argument("data", help="sequence folder (stereo folder, SCARED keyframe, generated)")
+    p.add_argument(
+        "data", nargs="+", help="sequence folder(s) (stereo folder, SCARED keyframe, generated)"
+    )
     p.add_argument(
         "--pairs",
-        choices=["stereo", "temporal"],
+        choices=["stereo", "temporal", "keyframe"],
         default="stereo",
-        help="stereo: left/right of each frame (truth = calibration); temporal: "
-        "left frames --gaps apart (truth = ground-truth poses)",
+        help="stereo: left/right of each frame (truth = calibration); temporal: left frames "
+        "--gaps apart (truth = ground-truth poses); keyframe: the paper's SCARED sampling "
+        "(needs per-frame depth and poses)",
     )
+    p.add_argument("--every", type=int, default=40, help="keyframe: every N-th labelled frame")
+    p.add_argument("--size", default="640x512", help="keyframe: image size WxH (default 640x512)")
     p.add_argument("--frames", help="frame numbers, e.g. 101-191 (default all)")
     p.add_argument("--gt", help="TUM ground-truth file (default: the sequence's own)")
     p.add_argument("--gaps", type=int, nargs="+", default=[1, 3, 6], help="temporal frame gaps")
@@ -270,39 +275,17 @@ def _rotation_images(args) -> list:
 
 
 def _pose(args, out: Path) -> str:
-    from ride_vo.datasets.base import Frame
     from ride_vo.errors import InputError
-    from ride_vo.eval.data import open_eval_sequence, parse_range
-    from ride_vo.eval.pose import pose_benchmark, rolled_pair, stereo_pairs, temporal_pairs
+    from ride_vo.eval.pose import pose_benchmark, rolled_pair
     from ride_vo.eval.report import md_table, plot_pose_cdf, plot_pose_groups
 
-    seq = open_eval_sequence(args.data, args.gt)
-    nums = parse_range(args.frames, seq.numbers)
-    calib = seq.calibration
-    if args.pairs == "stereo":
-        if not calib.is_stereo:
-            raise InputError(f"{args.data}: stereo pairs need a stereo calibration")
-        frames = (Frame(n, 0.0, seq.left(n), seq.right(n)) for n in nums)
-        pairs = stereo_pairs(frames, calib)
-        truth = "stereo calibration (left -> right)"
-    else:
-        if not seq.poses:
-            raise InputError(f"{args.data}: temporal pairs need ground-truth poses (--gt FILE)")
-        if any(g < 1 for g in args.gaps):
-            raise InputError("--gaps: must be >= 1")
-        imgs = [seq.left(n) for n in nums]
-        pairs = temporal_pairs(
-            imgs,
-            [seq.poses.get(n) for n in nums],
-            calib.K_left,
-            calib.D_left,
-            gaps=args.gaps,
-            names=[str(n) for n in nums],
-            step=max(1, args.step),
-        )
-        truth = f"ground-truth poses ({args.gt or 'the sequence'})"
+    pairs, nums, truth = [], [], ""
+    for data in args.data:
+        got, n_used, truth = _pose_pairs(args, data)
+        pairs += got
+        nums += n_used
     if not pairs:
-        raise InputError(f"{args.data}: no pairs in frames {args.frames or 'all'}")
+        raise InputError(f"{' '.join(args.data)}: no pairs in frames {args.frames or 'all'}")
     rolls = [float(r) for r in args.rolls]
     if rolls != [0.0]:
         pairs = [rolled_pair(p, r) for p in pairs for r in rolls]
@@ -338,7 +321,8 @@ def _pose(args, out: Path) -> str:
     md = _header(
         f"Relative pose ({args.pairs} pairs)",
         [
-            f"data: {args.data}, frames {nums[0]}..{nums[-1]} ({len(nums)} frames)",
+            f"data: {', '.join(args.data)}, {len(nums)} frames"
+            + (f" ({nums[0]}..{nums[-1]})" if nums else ""),
             f"truth: {truth}",
             "pose: essential matrix, OpenCV MAGSAC++ "
             f"({args.ransac_px:g} px), error = max(rotation, translation direction)",
@@ -360,12 +344,60 @@ def _pose(args, out: Path) -> str:
     payload = {
         "experiment": "pose",
         "pairs": args.pairs,
-        "data": str(args.data),
+        "data": list(args.data),
         "frames": nums,
         "thresholds": th,
         "results": res,
     }
     return _finish(out, md, payload)
+
+
+def _pose_pairs(args, data: str):
+    """(pairs, frame numbers used, description of the truth) of one data folder."""
+    from ride_vo.datasets.base import Frame
+    from ride_vo.errors import InputError
+    from ride_vo.eval.data import open_eval_sequence, parse_range
+    from ride_vo.eval.pose import keyframe_pairs, stereo_pairs, temporal_pairs
+
+    seq = open_eval_sequence(data, args.gt)
+    nums = parse_range(args.frames, seq.numbers)
+    calib = seq.calibration
+    if args.pairs == "stereo":
+        if not calib.is_stereo:
+            raise InputError(f"{data}: stereo pairs need a stereo calibration")
+        frames = (Frame(n, 0.0, seq.left(n), seq.right(n)) for n in nums)
+        return stereo_pairs(frames, calib), nums, "stereo calibration (left -> right)"
+    if args.pairs == "keyframe":
+        try:
+            w, h = (int(v) for v in args.size.lower().split("x"))
+        except ValueError:
+            raise InputError(f"--size {args.size!r}: want WxH") from None
+        pos = [seq.numbers.index(n) for n in nums]
+        pairs = keyframe_pairs(
+            lambda i: seq.seq[pos[i]],
+            len(pos),
+            calib.K_left,
+            calib.D_left,
+            every=max(1, args.every),
+            size=(w, h),
+            name=f"{Path(data).name}:",
+        )
+        return pairs, nums, "frame poses; pairs by point-cloud overlap 40-95% (paper)"
+    if not seq.poses:
+        raise InputError(f"{data}: temporal pairs need ground-truth poses (--gt FILE)")
+    if any(g < 1 for g in args.gaps):
+        raise InputError("--gaps: must be >= 1")
+    imgs = [seq.left(n) for n in nums]
+    pairs = temporal_pairs(
+        imgs,
+        [seq.poses.get(n) for n in nums],
+        calib.K_left,
+        calib.D_left,
+        gaps=args.gaps,
+        names=[str(n) for n in nums],
+        step=max(1, args.step),
+    )
+    return pairs, nums, f"ground-truth poses ({args.gt or 'the sequence'})"
 
 
 # ---- tracking ---------------------------------------------------------------------------

@@ -258,6 +258,97 @@ def point_cloud_overlap(
     return o
 
 
+def resize_view(gray: np.ndarray, K: np.ndarray, size: tuple[int, int] | None):
+    """Resize an image to ``size`` (w, h) and scale its intrinsics to match (pixel centres:
+    ``x' = (x + 0.5) s - 0.5``); distortion coefficients are unchanged. None: as is."""
+    gray = _gray(gray)
+    K = np.asarray(K, np.float64)
+    if size is None or (gray.shape[1], gray.shape[0]) == tuple(size):
+        return gray, K
+    w, h = size
+    sx, sy = w / gray.shape[1], h / gray.shape[0]
+    interp = cv2.INTER_AREA if sx < 1 else cv2.INTER_LINEAR
+    img = cv2.resize(gray, (int(w), int(h)), interpolation=interp)
+    K2 = K.copy()
+    K2[0, 0] *= sx
+    K2[1, 1] *= sy
+    K2[0, 1] *= sx
+    K2[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+    K2[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+    return img, K2
+
+
+def depth_points(depth_mm: np.ndarray, K: np.ndarray, step: int = 8) -> np.ndarray:
+    """Camera-frame 3D points (mm, (N, 3)) of a z-depth map sampled every ``step`` px;
+    unknown depth (NaN, <= 0) is dropped."""
+    d = np.asarray(depth_mm, np.float64)
+    ys, xs = np.mgrid[0 : d.shape[0] : step, 0 : d.shape[1] : step]
+    z = d[ys, xs].ravel()
+    ok = np.isfinite(z) & (z > 0)
+    x = (xs.ravel()[ok] - K[0, 2]) / K[0, 0]
+    y = (ys.ravel()[ok] - K[1, 2]) / K[1, 1]
+    return np.c_[x * z[ok], y * z[ok], z[ok]]
+
+
+def keyframe_pairs(
+    load: Callable[[int], object],
+    n_frames: int,
+    K: np.ndarray,
+    D: np.ndarray | None,
+    every: int = 40,
+    size: tuple[int, int] | None = (640, 512),
+    step_px: int = 8,
+    name: str = "",
+    **sampling,
+) -> list[PosePair]:
+    """The paper's SCARED pairs over one keyframe sequence of ``n_frames``.
+
+    ``load(i)`` gives frame i with ``left``, ``depth_mm`` (left z-depth, NaN/0 unknown)
+    and ``T_wc`` (mm); frames without depth or pose are dropped (only their depth points
+    and poses are kept in memory). Overlap of two frames = the smaller of the two fractions
+    of one frame's depth points that project inside the other image
+    (:func:`point_cloud_overlap`). Images are resized to ``size`` (640x512 in the paper)
+    with K scaled; ``sampling`` goes to :func:`sample_keyframe_pairs` (``lo``, ``hi``,
+    ``min_first``).
+    """
+    kept: list[tuple[int, np.ndarray, np.ndarray]] = []
+    wh = None
+    for i in range(n_frames):
+        f = load(i)
+        if getattr(f, "depth_mm", None) is None or getattr(f, "T_wc", None) is None:
+            continue
+        wh = (f.depth_mm.shape[1], f.depth_mm.shape[0])
+        kept.append((i, np.asarray(f.T_wc, np.float64), depth_points(f.depth_mm, K, step_px)))
+    if len(kept) < 2:
+        return []
+
+    def overlap(a: int, b: int) -> float:
+        return point_cloud_overlap(kept[a][2], kept[a][1], kept[b][1], K, wh, kept[b][2])
+
+    Dz = np.zeros(5) if D is None else np.asarray(D, float).ravel()
+    out = []
+    for a, b in sample_keyframe_pairs(len(kept), overlap, every=every, **sampling):
+        (i, Ti, _), (j, Tj, _) = kept[a], kept[b]
+        img0, K0 = resize_view(load(i).left, K, size)
+        img1, K1 = resize_view(load(j).left, K, size)
+        R, t = relative_from_poses(Ti, Tj)
+        out.append(
+            PosePair(
+                f"{name}kf-{i}-{j}",
+                img0,
+                img1,
+                K0,
+                K1,
+                R,
+                t,
+                Dz,
+                Dz,
+                {"kind": "keyframe", "frames": (i, j)},
+            )
+        )
+    return out
+
+
 # ---- estimation and benchmark -----------------------------------------------------------
 
 
