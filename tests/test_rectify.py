@@ -47,6 +47,8 @@ def test_stereo_rectification_rows_disparity_and_baseline():
         -rect.K[0, 0] * rect.baseline_mm
     )
     np.testing.assert_allclose(rect.R1 @ rect.R1.T, np.eye(3), atol=1e-12)
+    (mlx, mly), (mrx, mry) = rect.maps
+    assert mlx.shape == (H, W) and mlx.dtype == np.float32 and mry.shape == (H, W)
     P = points()
     uvl = project(P, c.K_left, c.D_left)
     uvr = project(P, c.K_right, c.D_right, c.R, c.T)

@@ -105,6 +105,12 @@ class Rectification:
         rays = np.stack([u, v, np.ones_like(u)], -1) @ Kinv.T  # rectified frame, z = 1
         self._ray_z = (rays @ self.R1)[..., 2].astype(np.float32)  # (R1^T r)_z
 
+    @property
+    def maps(self) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray] | None]:
+        """``(maps_left, maps_right)``: float32 (map_x, map_y) pairs for ``cv2.remap``
+        (rectified pixel -> raw pixel); ``maps_right`` is None for a monocular calibration."""
+        return self.maps_left, self.maps_right
+
     # ---- images -----------------------------------------------------------------------
 
     def _check(self, img: np.ndarray, what: str) -> None:
