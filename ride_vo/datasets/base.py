@@ -79,7 +79,8 @@ class Sequence:
     read (index -> reason); iteration skips them with a warning rather than failing.
 
     ``seq[i]`` always returns a Frame (a bad one has ``left is None`` and
-    ``meta["error"]``); ``for f in seq`` yields only good frames. ``seq.rectification``
+    ``meta["error"]``); ``for f in seq`` yields only good frames. ``skipped`` fills as
+    frames are read (readers do not pre-decode every file when they open). ``seq.rectification``
     is computed once (lazily) from ``seq.calibration``. ``ground_truth()`` returns
     ``(timestamps (N,) s, T_wc (N,4,4) mm)`` for the frames that have a pose, or None.
     """
