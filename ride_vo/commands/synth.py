@@ -1,0 +1,93 @@
+"""``ride-vo synth``: render a synthetic endoscopic stereo sequence with exact ground truth
+(thin layer over :mod:`ride_vo.synth`)."""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "render a synthetic endoscopic stereo sequence with exact poses and depth"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("out_dir", help="output folder (created)")
+    p.add_argument("--frames", type=int, default=100, help="number of stereo frames (100)")
+    p.add_argument("--size", default="640x512", help="image size WxH (640x512)")
+    p.add_argument("--seed", type=int, default=0, help="random seed: same seed, same sequence (0)")
+    p.add_argument("--motion", choices=("gentle", "roll"), default="gentle", help="camera path")
+    p.add_argument(
+        "--deform", choices=("none", "breathing"), default="none", help="tissue deformation"
+    )
+    p.add_argument(
+        "--format",
+        choices=("folder", "scared"),
+        default="folder",
+        help="stereo folder (default) or SCARED dataset_synth/keyframe_1/",
+    )
+    p.add_argument("--jpeg", action="store_true", help="JPEG images instead of PNG (folder)")
+    p.add_argument("--jpeg-quality", type=int, default=92, help="JPEG quality (92)")
+    p.add_argument("--no-depth", action="store_true", help="do not write depth / scene points")
+    p.add_argument("--fps", type=float, default=5.0, help="frame rate of the timestamps (5)")
+    p.add_argument("--distortion", action="store_true", help="add radial lens distortion")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+
+
+def _size(text: str) -> tuple[int, int]:
+    from ride_vo.errors import InputError
+
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise InputError(f"--size {text!r}: want WxH, e.g. 640x512") from None
+    if w < 16 or h < 16:
+        raise InputError(f"--size {text!r}: at least 16x16")
+    return w, h
+
+
+def main(args: argparse.Namespace) -> int:
+    import time
+
+    from tqdm import tqdm
+
+    from ride_vo.errors import InputError
+    from ride_vo.synth import Scene, SynthConfig
+    from ride_vo.synth.write import write_sequence
+
+    if args.frames < 1:
+        raise InputError(f"--frames {args.frames}: need at least 1")
+    if not args.fps > 0:
+        raise InputError(f"--fps {args.fps}: must be positive")
+    cfg = SynthConfig(
+        frames=args.frames,
+        size=_size(args.size),
+        seed=args.seed,
+        motion=args.motion,
+        deform=args.deform,
+        distortion=args.distortion,
+        fps=args.fps,
+    )
+    t0 = time.perf_counter()
+    scene = Scene(cfg)
+    t1 = time.perf_counter()
+
+    def progress(frames):
+        return tqdm(frames, total=cfg.frames, desc="synth", unit="frame", disable=args.quiet)
+
+    root = write_sequence(
+        cfg,
+        args.out_dir,
+        args.format,
+        jpeg=args.jpeg,
+        depth=not args.no_depth,
+        jpeg_quality=args.jpeg_quality,
+        scene=scene,
+        progress=progress,
+    )
+    t2 = time.perf_counter()
+    if not args.quiet:
+        w, h = cfg.size
+        print(
+            f"ride-vo synth: {cfg.frames} stereo frames {w}x{h} ({cfg.motion}, deform {cfg.deform},"
+            f" seed {cfg.seed}) -> {root}\n  scene {t1 - t0:.1f} s, frames {t2 - t1:.1f} s"
+            f" ({(t2 - t1) / cfg.frames:.2f} s/frame incl. writing)"
+        )
+    return 0
