@@ -1,0 +1,209 @@
+#!/usr/bin/env python
+"""Benchmark `ride-vo run`: accuracy, losses and speed per feature type.
+
+Sequences:
+- synthetic 640x512 stereo sequences rendered with ride_vo.synth (gentle, roll-heavy,
+  breathing = gentle motion on deforming tissue), written as stereo folders (no depth:
+  the tracker uses stereo SGBM) with exact ground truth;
+- the real SCARED d9 sequence (../shared/data/scared_d9_640), frames 1-100 against its
+  pseudo-ground-truth (Sim(3) and SE(3) ATE).
+
+Prints a Markdown table and writes every number to JSON.
+
+    python tools/bench_tracker.py --features sift orb --frames 60 --json runs/bench/tracker.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import platform
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+SYNTH = {
+    "gentle": {"motion": "gentle", "deform": "none"},
+    "roll": {"motion": "roll", "deform": "none"},
+    "breathing": {"motion": "gentle", "deform": "breathing"},
+}
+
+
+def write_synth(kind: str, out: Path, frames: int, seed: int = 0) -> Path:
+    """Render one synthetic sequence into a stereo folder (cached: kept if complete)."""
+    import cv2
+    import numpy as np
+
+    from ride_vo.datasets.calibration import write_calibration_yaml
+    from ride_vo.datasets.conventions import write_tum
+    from ride_vo.synth.render import Scene, SynthConfig
+
+    done = out / "groundtruth.txt"
+    if done.is_file() and len(list((out / "left").glob("*.png"))) == frames:
+        return out
+    cfg = SynthConfig(frames=frames, size=(640, 512), seed=seed, **SYNTH[kind])
+    scene = Scene(cfg)
+    (out / "left").mkdir(parents=True, exist_ok=True)
+    (out / "right").mkdir(parents=True, exist_ok=True)
+    write_calibration_yaml(out / "endoscope_calibration.yaml", scene.calibration)
+    stamps, poses = [], []
+    for k in range(frames):
+        fr = scene.render(k)
+        cv2.imwrite(str(out / "left" / f"frame_{k:05d}.png"), fr.left)
+        cv2.imwrite(str(out / "right" / f"frame_{k:05d}.png"), fr.right)
+        stamps.append(fr.timestamp)
+        poses.append(fr.T_wc)
+    (out / "times.txt").write_text("".join(f"{t:.6f}\n" for t in stamps))
+    write_tum(done, np.array(stamps), np.array(poses), unit_mm=False)
+    return out
+
+
+def run_one(
+    seq_path: Path, features: str, out: Path, frames: str | None, gt: Path | None, preset: str
+) -> dict:
+    from ride_vo.datasets import open_sequence
+    from ride_vo.tracker import parse_frames, track
+    from ride_vo.tracker import preset as get_preset
+
+    seq = open_sequence(seq_path, ground_truth=gt)
+    cfg = get_preset(preset)
+    cfg.features = features
+    cfg.record = False
+    t0 = time.perf_counter()
+    res = track(seq, cfg, out, frames=parse_frames(frames, len(seq)))
+    wall = time.perf_counter() - t0
+    s = res.summary
+    acc = s.get("accuracy") or {}
+    ms = s["ms_per_frame"]
+    total = sum(ms.values())
+    net = ms.get("features", 0.0)
+    return {
+        "features": s["features"]["name"],
+        "frames": s["frames_processed"],
+        "posed": s["frames_posed"],
+        "keyframes": s["keyframes"],
+        "segments": s["n_segments"],
+        "losses": s["tracking_losses"],
+        "lost_frames": len(s["lost_frames"]),
+        "inliers_mean": s["inliers"]["mean"],
+        "depth_coverage": s["depth"]["keypoints_with_depth_mean"],
+        "ate_se3_mm": acc.get("ate_se3_rmse_mm"),
+        "ate_se3_pct_path": acc.get("ate_se3_pct_of_path"),
+        "ate_sim3_mm": acc.get("ate_sim3_rmse_mm"),
+        "sim3_scale": acc.get("sim3_scale"),
+        "path_mm": acc.get("path_length_mm"),
+        "rpe_trans_pct": acc.get("rpe_trans_pct"),
+        "rpe_rot_deg": acc.get("rpe_rot_deg_per_frame"),
+        "fps": s["fps"],
+        "wall_s": wall,
+        "ms_per_frame": ms,
+        "non_feature_share": (total - net) / total if total > 0 else None,
+        "out": str(out),
+    }
+
+
+def _f(v, fmt: str) -> str:
+    return "-" if v is None else format(v, fmt)
+
+
+def table(rows: list[dict]) -> str:
+    head = (
+        "| sequence | features | frames | KF | segments | lost | inliers | ATE SE(3) mm | % path | "
+        "ATE Sim(3) mm | RPE % | RPE deg/frame | fps | ms/frame: features / depth / match / pose / refine | non-feature share |"
+    )
+    lines = [head, "|" + "|".join(["---"] * (head.count("|") - 1)) + "|"]
+    for r in rows:
+        ms = r["ms_per_frame"]
+        stages = " / ".join(
+            _f(ms.get(k), ".0f") for k in ("features", "depth", "matching", "pose", "refine")
+        )
+        lines.append(
+            f"| {r['sequence']} | {r['features']} | {r['posed']}/{r['frames']} | {r['keyframes']} | {r['segments']} | "
+            f"{r['lost_frames']} | {_f(r['inliers_mean'], '.0f')} | {_f(r['ate_se3_mm'], '.3f')} | "
+            f"{_f(r['ate_se3_pct_path'], '.2f')} | {_f(r['ate_sim3_mm'], '.3f')} | {_f(r['rpe_trans_pct'], '.1f')} | "
+            f"{_f(r['rpe_rot_deg'], '.3f')} | {_f(r['fps'], '.2f')} | {stages} | {_f(r['non_feature_share'], '.0%')} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "--features",
+        nargs="+",
+        default=None,
+        help="default: sift orb (+ ride-t if model/ride-t.onnx exists)",
+    )
+    p.add_argument("--synth", nargs="*", default=list(SYNTH), help="synthetic kinds (none: skip)")
+    p.add_argument("--frames", type=int, default=60, help="frames per synthetic sequence")
+    p.add_argument(
+        "--scared",
+        default=str(REPO.parent / "shared" / "data" / "scared_d9_640"),
+        help="SCARED d9 folder ('' to skip)",
+    )
+    p.add_argument(
+        "--scared-frames",
+        default="0:100",
+        help="0-based START:END of the SCARED frames (default 0:100 = frames 1-100)",
+    )
+    p.add_argument("--preset", default="default")
+    p.add_argument(
+        "--work", default=str(REPO / "runs" / "bench"), help="sequences and runs go here"
+    )
+    p.add_argument("--json", default=None, help="JSON output (default: WORK/tracker.json)")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+
+    from ride_vo.features import default_model_path
+
+    feats = args.features or (
+        ["sift", "orb"] + (["ride-t"] if default_model_path("ride-t").is_file() else [])
+    )
+    work = Path(args.work)
+    rows = []
+    for kind in args.synth:
+        t0 = time.perf_counter()
+        seq = write_synth(kind, work / "seq" / f"synth_{kind}_{args.frames}", args.frames)
+        print(
+            f"[bench] {kind}: sequence ready in {time.perf_counter() - t0:.0f} s", file=sys.stderr
+        )
+        for feat in feats:
+            r = run_one(seq, feat, work / "runs" / f"{kind}_{feat}", None, None, args.preset)
+            r["sequence"] = f"synth {kind}"
+            rows.append(r)
+            print(table([r]).splitlines()[-1], file=sys.stderr)
+    if args.scared and Path(args.scared).is_dir():
+        gt = Path(args.scared) / "pseudo_gt_frames_001-100_tum_mm.txt"
+        for feat in feats:
+            r = run_one(
+                Path(args.scared),
+                feat,
+                work / "runs" / f"scared_d9_{feat}",
+                args.scared_frames,
+                gt,
+                args.preset,
+            )
+            r["sequence"] = f"SCARED d9 {args.scared_frames}"
+            rows.append(r)
+            print(table([r]).splitlines()[-1], file=sys.stderr)
+    print(table(rows))
+    out = Path(args.json) if args.json else work / "tracker.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    meta = {
+        "command": " ".join(
+            ["python", "tools/bench_tracker.py"] + (argv if argv is not None else sys.argv[1:])
+        ),
+        "machine": f"{platform.machine()} {platform.processor() or ''} cpus={__import__('os').cpu_count()}",
+        "rows": rows,
+    }
+    out.write_text(json.dumps(meta, indent=2))
+    print(f"[bench] wrote {out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
