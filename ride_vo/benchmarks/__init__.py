@@ -1,0 +1,25 @@
+"""Benchmarks behind ``ride-vo bench ACTION``.
+
+Each action is a module ``ride_vo/benchmarks/<action>.py`` defining ``HELP`` (one line),
+``add_arguments(parser)`` and ``main(args) -> int`` (heavy imports inside functions, as for
+sub-commands). ``ride-vo bench`` discovers them: adding an action (e.g. ``run`` for the
+tracker) is one new module, no edit elsewhere.
+"""
+
+from __future__ import annotations
+
+import importlib
+import pkgutil
+from types import ModuleType
+
+
+def actions() -> dict[str, ModuleType]:
+    """{action name: module} of every benchmark module with HELP, add_arguments and main."""
+    out: dict[str, ModuleType] = {}
+    for info in sorted(pkgutil.iter_modules(__path__), key=lambda i: i.name):
+        if info.name.startswith("_"):
+            continue
+        mod = importlib.import_module(f"{__name__}.{info.name}")
+        if all(hasattr(mod, a) for a in ("HELP", "add_arguments", "main")):
+            out[info.name.replace("_", "-")] = mod
+    return out

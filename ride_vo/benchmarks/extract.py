@@ -1,0 +1,560 @@
+"""``ride-vo bench extract``: how fast RIDE extracts features on this machine.
+
+Per configuration and input size: median ms per image for torch eager (the exported plain
+network), onnxruntime fp32 (network only, both output layouts, and the whole
+``RideExtractor`` call), onnxruntime int8 (static QDQ quantization calibrated on real
+frames); achieved GFLOP/s = 2 * MACs / time against the peak of a large float32 matrix
+product measured in the same run; OpenCV SIFT and ORB on the same images. The int8 cost in
+descriptor quality is the mean matching accuracy (MMA, MNN matching, 3 px) on rotated
+copies of real frames, fp32 minus int8.
+
+Random weights are used where no trained ``model/<config>.onnx`` exists (speed does not
+depend on the weights; MMA of random weights means little and is labelled so).
+Needs torch + e2cnn + onnx (export, torch timing) and onnxruntime.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import tempfile
+import time
+from collections.abc import Callable
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+HELP = "feature extraction speed (torch, onnxruntime fp32/int8, SIFT, ORB) and int8 MMA cost"
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _size(s: str) -> tuple[int, int]:
+    try:
+        w, h = s.lower().split("x")
+        return int(w), int(h)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size {s!r}: expected WxH, e.g. 640x512") from None
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--list", action="store_true", help="print each configuration's params and MACs, exit"
+    )
+    p.add_argument("--configs", default="ride-t,ride", help="comma list (default ride-t,ride)")
+    p.add_argument("--sizes", default="640x512,320x256", help="comma list of WxH input sizes")
+    p.add_argument(
+        "--reps", type=int, default=3, help="timed repetitions after 1 warm-up (default 3)"
+    )
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="threads for torch/onnxruntime (default: all cores)",
+    )
+    p.add_argument(
+        "--frames",
+        type=Path,
+        default=None,
+        help="folder of real frames (default ../shared/data/scared_d9_640/left)",
+    )
+    p.add_argument(
+        "--calib-frames",
+        type=int,
+        default=8,
+        help="int8 calibration frames, spread over frames 1-100 (default 8)",
+    )
+    p.add_argument(
+        "--calib-size", type=_size, default=(320, 256), help="calibration WxH (default 320x256)"
+    )
+    p.add_argument(
+        "--mma-frames", default="120,150,180", help="frame numbers for the rotated-pair MMA"
+    )
+    p.add_argument("--mma-angles", default="45,90,135,180", help="rotation angles in degrees")
+    p.add_argument(
+        "--mma-size", type=_size, default=(320, 256), help="MMA image WxH (default 320x256)"
+    )
+    p.add_argument(
+        "--mma-keypoints", type=int, default=2000, help="top-k for the MMA (default 2000)"
+    )
+    p.add_argument(
+        "--model-dir",
+        type=Path,
+        default=REPO / "model",
+        help="trained <config>.onnx here are used when present",
+    )
+    p.add_argument("--no-torch", action="store_true", help="skip torch eager timing")
+    p.add_argument("--no-int8", action="store_true", help="skip int8 quantization")
+    p.add_argument("--no-dense", action="store_true", help="skip the dense-output layout timing")
+    p.add_argument("--no-classical", action="store_true", help="skip SIFT/ORB")
+    p.add_argument(
+        "-o",
+        "--output",
+        type=Path,
+        default=REPO / "docs/benchmarks/extract.json",
+        help="JSON output",
+    )
+    p.add_argument(
+        "--markdown", type=Path, default=None, help="also write the table as Markdown here"
+    )
+
+
+# ---- measurement helpers -----------------------------------------------------------------
+
+
+def time_call(fn: Callable[[], Any], reps: int, warmup: int = 1) -> list[float]:
+    """Wall-clock seconds of ``reps`` calls after ``warmup`` untimed ones."""
+    for _ in range(warmup):
+        fn()
+    out = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t)
+    return out
+
+
+def matmul_peak_gflops(
+    n: int = 2048, reps: int = 3, threads: int | None = None
+) -> dict[str, float]:
+    """Best GFLOP/s (2 n^3 per product) of an n x n float32 matrix product, numpy and torch."""
+    rng = np.random.default_rng(0)
+    a = rng.random((n, n), dtype=np.float32)
+    b = rng.random((n, n), dtype=np.float32)
+    flops = 2.0 * n**3
+    res = {"n": n, "numpy": flops / min(time_call(lambda: a @ b, reps)) / 1e9}
+    try:
+        import torch
+
+        if threads:
+            torch.set_num_threads(threads)
+        ta, tb = torch.from_numpy(a), torch.from_numpy(b)
+        with torch.inference_mode():
+            res["torch"] = flops / min(time_call(lambda: ta @ tb, reps)) / 1e9
+    except ImportError:
+        pass
+    res["peak"] = max(v for k, v in res.items() if k in ("numpy", "torch"))
+    return res
+
+
+def read_frame(folder: Path, number: int) -> np.ndarray:
+    import cv2
+
+    from ride_vo.errors import InputError
+
+    path = folder / f"frame_{number:05d}.jpg"
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise InputError(f"frame {path}: cannot read")
+    return img
+
+
+def resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    import cv2
+
+    if (img.shape[1], img.shape[0]) == tuple(size):
+        return img
+    return cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+
+
+def quantize_int8(fp32_path: Path, out_path: Path, calib: list[np.ndarray]) -> Path:
+    """Static QDQ quantization (uint8 activations, int8 per-channel weights, MinMax
+    calibration) of an exported RIDE graph. ``calib``: network inputs [1,1,H,W] float32."""
+    from onnxruntime.quantization import (
+        CalibrationDataReader,
+        CalibrationMethod,
+        QuantFormat,
+        QuantType,
+        quantize_static,
+    )
+
+    class Reader(CalibrationDataReader):
+        def __init__(self) -> None:
+            self.it = iter(calib)
+
+        def get_next(self):
+            x = next(self.it, None)
+            return None if x is None else {"image": x}
+
+    src = fp32_path
+    try:
+        from onnxruntime.quantization.shape_inference import quant_pre_process
+
+        pre = out_path.with_name(out_path.stem + "_pre.onnx")
+        quant_pre_process(str(fp32_path), str(pre), skip_symbolic_shape=True)
+        src = pre
+    except Exception:  # noqa: BLE001 - pre-processing is an optimisation only
+        src = fp32_path
+    quantize_static(
+        str(src),
+        str(out_path),
+        Reader(),
+        quant_format=QuantFormat.QDQ,
+        activation_type=QuantType.QUInt8,
+        weight_type=QuantType.QInt8,
+        per_channel=True,
+        calibrate_method=CalibrationMethod.MinMax,
+    )
+    if src != fp32_path:
+        Path(src).unlink(missing_ok=True)
+    side = fp32_path.with_suffix(".json")
+    if side.is_file():
+        meta = json.loads(side.read_text())
+        meta["quantization"] = {
+            "format": "QDQ",
+            "activations": "uint8",
+            "weights": "int8 per-channel",
+            "calibration": f"{len(calib)} frames, MinMax",
+        }
+        out_path.with_suffix(".json").write_text(json.dumps(meta, indent=2) + "\n")
+    return out_path
+
+
+def rotated_pair_mma(
+    extract: Callable[[np.ndarray], Any],
+    images: list[np.ndarray],
+    angles: list[float],
+    eps: float = 3.0,
+) -> dict[str, float]:
+    """MMA at ``eps`` px over (image, image rotated by angle about its centre) pairs.
+
+    Rotation with cv2.warpAffine (bilinear, same canvas; positive = counter-clockwise as
+    displayed); keypoints are kept only where covisible; MNN matching on descriptors; a
+    match is correct when the rotation maps the source keypoint within eps px of its match.
+    Per-pair fraction (0 without matches), averaged over pairs; also per angle.
+    """
+    import cv2
+
+    from ride_vo.matching import match
+
+    def inside(p, w, h):
+        return (p[:, 0] >= 0) & (p[:, 0] <= w - 1) & (p[:, 1] >= 0) & (p[:, 1] <= h - 1)
+
+    per_angle: dict[float, list[float]] = {a: [] for a in angles}
+    for img in images:
+        h, w = img.shape[:2]
+        f0 = extract(img)
+        for a in angles:
+            M = cv2.getRotationMatrix2D(((w - 1) / 2, (h - 1) / 2), a, 1.0)
+            Mi = cv2.invertAffineTransform(M)
+            rot = cv2.warpAffine(img, M, (w, h), flags=cv2.INTER_LINEAR)
+            f1 = extract(rot)
+
+            p01 = f0.keypoints @ M[:, :2].T + M[:, 2]
+            p10 = f1.keypoints @ Mi[:, :2].T + Mi[:, 2]
+            a0, a1 = (
+                f0.subset(np.flatnonzero(inside(p01, w, h))),
+                f1.subset(np.flatnonzero(inside(p10, w, h))),
+            )
+            if len(a0) == 0 or len(a1) == 0:
+                per_angle[a].append(0.0)
+                continue
+            m = match(a0, a1, "mnn")
+            if len(m) == 0:
+                per_angle[a].append(0.0)
+                continue
+            proj = a0.keypoints[m[:, 0]] @ M[:, :2].T + M[:, 2]
+            err = np.linalg.norm(proj - a1.keypoints[m[:, 1]], axis=1)
+            per_angle[a].append(float((err <= eps).mean()))
+    allv = [v for vs in per_angle.values() for v in vs]
+    out = {"mma": float(np.mean(allv)) if allv else 0.0, "eps": eps, "pairs": len(allv)}
+    out.update({f"mma_{a:g}deg": float(np.mean(v)) for a, v in per_angle.items()})
+    return out
+
+
+# ---- the benchmark ------------------------------------------------------------------------
+
+
+def _model_files(cfg_name: str, model_dir: Path, work: Path) -> dict[str, Any]:
+    """fp32 ONNX files (raw + dense layouts) for a configuration: the trained one in
+    model_dir if its sidecar says it is not random, else random weights (seed 0)."""
+    from ride_vo.ride.export import export_onnx, export_random
+    from ride_vo.ride.network import random_model
+
+    trained = model_dir / f"{cfg_name}.onnx"
+    info: dict[str, Any] = {"weights": "random (seed 0, BatchNorm calibrated on noise)"}
+    raw = None
+    if trained.is_file() and trained.with_suffix(".json").is_file():
+        meta = json.loads(trained.with_suffix(".json").read_text())
+        if (
+            meta.get("training", {}).get("weights") != "random"
+            and meta.get("output_layout", "raw") == "raw"
+        ):
+            raw = trained
+            info = {"weights": f"trained ({trained})", "training": meta.get("training", {})}
+    if raw is None:
+        raw = export_random(cfg_name, work / f"{cfg_name}.onnx")
+    dense = work / f"{cfg_name}_dense.onnx"
+    plain = random_model(cfg_name).export_plain()
+    export_onnx(plain, dense, layout="dense")
+    return {"raw": raw, "dense": dense, "plain": plain, **info}
+
+
+def run_benchmark(args: argparse.Namespace, log: Callable[[str], None] = print) -> dict:
+    import cv2
+    import onnxruntime as ort
+
+    from ride_vo.errors import InputError
+    from ride_vo.features.ride import RideExtractor, make_session
+    from ride_vo.ride.network import count_macs
+
+    threads = args.threads or os.cpu_count() or 1
+    frames = args.frames or (REPO.parent / "shared/data/scared_d9_640/left")
+    if not frames.is_dir():
+        raise InputError(f"frames folder {frames}: not found (pass --frames)")
+    configs = [c.strip() for c in args.configs.split(",") if c.strip()]
+    sizes = [_size(s) for s in args.sizes.split(",")]
+    reps = max(1, args.reps)
+    base = read_frame(frames, 101)
+    result: dict[str, Any] = {
+        "command": "ride-vo bench extract " + " ".join(getattr(args, "_argv", [])),
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor() or platform.machine(),
+            "cpu_count": os.cpu_count(),
+            "threads": threads,
+            "loadavg_start": os.getloadavg(),
+            "onnxruntime": ort.__version__,
+            "opencv": cv2.__version__,
+        },
+        "reps": reps,
+        "rows": [],
+        "int8_mma": {},
+    }
+    try:
+        import torch
+
+        torch.set_num_threads(threads)
+        result["machine"]["torch"] = torch.__version__
+    except ImportError:
+        torch = None
+    log("measuring matmul peak ...")
+    peak = matmul_peak_gflops(threads=threads)
+    result["peak_gflops"] = peak
+    log(f"peak float32 matmul: {peak['peak']:.1f} GFLOP/s ({peak})")
+
+    def add(config, size, backend, secs, macs=None, **extra):
+        med = statistics.median(secs)
+        row = {
+            "config": config,
+            "size": f"{size[0]}x{size[1]}",
+            "backend": backend,
+            "median_ms": 1e3 * med,
+            "times_ms": [1e3 * s for s in secs],
+        }
+        if macs:
+            row["gflops"] = 2 * macs / med / 1e9
+            row["pct_peak"] = 100 * row["gflops"] / peak["peak"]
+        row.update(extra)
+        result["rows"].append(row)
+        g = f" {row['gflops']:7.1f} GFLOP/s ({row['pct_peak']:.0f}% of peak)" if macs else ""
+        log(f"{config:8} {row['size']:>8} {backend:24} {row['median_ms']:9.1f} ms{g}")
+
+    calib_n = max(1, args.calib_frames)
+    calib_ids = np.linspace(1, 100, calib_n).round().astype(int)
+    mma_ids = [int(s) for s in args.mma_frames.split(",") if s.strip()]
+    angles = [float(s) for s in args.mma_angles.split(",") if s.strip()]
+    mma_imgs = [resize(read_frame(frames, i), args.mma_size) for i in mma_ids]
+
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        for cfg_name in configs:
+            files = _model_files(cfg_name, args.model_dir, work)
+            result.setdefault("weights", {})[cfg_name] = files["weights"]
+            log(f"{cfg_name}: weights {files['weights']}")
+            int8_path = None
+            if not args.no_int8:
+                t = time.perf_counter()
+                calib = []
+                for i in calib_ids:
+                    img = resize(read_frame(frames, int(i)), args.calib_size)
+                    calib.append((img.astype(np.float32) / 255.0)[None, None])
+                int8_path = quantize_int8(Path(files["raw"]), work / f"{cfg_name}_int8.onnx", calib)
+                log(
+                    f"{cfg_name}: int8 quantized in {time.perf_counter() - t:.0f} s "
+                    f"({calib_n} calibration frames at {args.calib_size[0]}x{args.calib_size[1]})"
+                )
+            s_raw = make_session(files["raw"], threads)
+            s_dense = None if args.no_dense else make_session(files["dense"], threads)
+            s_int8 = make_session(int8_path, threads) if int8_path else None
+            for size in sizes:
+                img = resize(base, size)
+                x = (img.astype(np.float32) / 255.0)[None, None]
+                macs = count_macs(cfg_name, size[1], size[0])
+                if torch is not None and not args.no_torch:
+                    xt = torch.from_numpy(x)
+                    with torch.inference_mode():
+                        add(
+                            cfg_name,
+                            size,
+                            "torch eager fp32",
+                            time_call(partial(files["plain"], xt), reps),
+                            macs,
+                        )
+                add(
+                    cfg_name,
+                    size,
+                    "onnxruntime fp32",
+                    time_call(partial(s_raw.run, None, {"image": x}), reps),
+                    macs,
+                )
+                if s_dense is not None:
+                    add(
+                        cfg_name,
+                        size,
+                        "onnxruntime fp32 dense",
+                        time_call(partial(s_dense.run, None, {"image": x}), reps),
+                        macs,
+                    )
+                ex = RideExtractor(files["raw"], max_keypoints=10000, threads=threads)
+                ex.session = s_raw
+                add(
+                    cfg_name,
+                    size,
+                    "extract total fp32",
+                    time_call(partial(ex, img), reps),
+                    macs,
+                    note="RideExtractor call: preprocess + network + top-10000 + alignment",
+                )
+                if s_int8 is not None:
+                    add(
+                        cfg_name,
+                        size,
+                        "onnxruntime int8",
+                        time_call(partial(s_int8.run, None, {"image": x}), reps),
+                        macs,
+                    )
+            if s_int8 is not None and mma_imgs:
+                t = time.perf_counter()
+                mm = {}
+                for label, path in (("fp32", files["raw"]), ("int8", int8_path)):
+                    e = RideExtractor(path, max_keypoints=args.mma_keypoints, threads=threads)
+                    mm[label] = rotated_pair_mma(e, mma_imgs, angles)
+                mm["cost"] = mm["fp32"]["mma"] - mm["int8"]["mma"]
+                mm["weights"] = files["weights"]
+                mm["setup"] = (
+                    f"frames {mma_ids} at {args.mma_size[0]}x{args.mma_size[1]}, angles {angles}, "
+                    f"top-{args.mma_keypoints}, MNN, eps 3 px"
+                )
+                result["int8_mma"][cfg_name] = mm
+                log(
+                    f"{cfg_name}: MMA@3px fp32 {mm['fp32']['mma']:.3f} int8 {mm['int8']['mma']:.3f} "
+                    f"cost {mm['cost']:+.3f} ({time.perf_counter() - t:.0f} s)"
+                )
+    if not args.no_classical:
+        cv2.setNumThreads(threads)
+        sift = cv2.SIFT_create()
+        orb = cv2.ORB_create(nfeatures=10000)
+        for size in sizes:
+            img = resize(base, size)
+            for name, det in (("sift", sift), ("orb", orb)):
+                n = len(det.detectAndCompute(img, None)[0])
+                add(
+                    name,
+                    size,
+                    f"opencv {cv2.__version__}",
+                    time_call(partial(det.detectAndCompute, img, None), reps),
+                    keypoints=n,
+                )
+    result["machine"]["loadavg_end"] = os.getloadavg()
+    result["targets"] = check_targets(result)
+    return result
+
+
+def check_targets(result: dict) -> dict:
+    """The issue's targets: fp32 network >= 60 % of the matmul peak; int8 >= 1.5x fp32
+    at an MMA cost <= 0.02 (per configuration and size)."""
+    rows = result["rows"]
+    out = {}
+    for r in rows:
+        if r["backend"] != "onnxruntime fp32":
+            continue
+        key = f"{r['config']} {r['size']}"
+        t = {"fp32_pct_peak": r.get("pct_peak"), "fp32_ge_60pct": (r.get("pct_peak") or 0) >= 60}
+        q = [
+            s
+            for s in rows
+            if s["backend"] == "onnxruntime int8"
+            and s["config"] == r["config"]
+            and s["size"] == r["size"]
+        ]
+        if q:
+            t["int8_speedup"] = r["median_ms"] / q[0]["median_ms"]
+            mm = result["int8_mma"].get(r["config"])
+            t["int8_mma_cost"] = mm["cost"] if mm else None
+            t["int8_target_met"] = (
+                t["int8_speedup"] >= 1.5 and mm is not None and mm["cost"] <= 0.02
+            )
+        out[key] = t
+    return out
+
+
+def markdown_table(result: dict) -> str:
+    peak = result["peak_gflops"]
+    lines = [
+        f"Peak float32 matmul ({peak['n']}x{peak['n']}): {peak['peak']:.1f} GFLOP/s "
+        f"(numpy {peak['numpy']:.1f}"
+        + (f", torch {peak['torch']:.1f}" if "torch" in peak else "")
+        + ").",
+        f"Median of {result['reps']} runs after 1 warm-up, {result['machine']['threads']} threads, "
+        f"load average {result['machine']['loadavg_start'][0]:.1f} at start, "
+        f"{result['machine']['loadavg_end'][0]:.1f} at end.",
+        "",
+        "| config | size | backend | median ms | GFLOP/s | % of peak | note |",
+        "|---|---|---|---:|---:|---:|---|",
+    ]
+    for r in result["rows"]:
+        g = f"{r['gflops']:.1f}" if "gflops" in r else ""
+        p = f"{r['pct_peak']:.0f}" if "pct_peak" in r else ""
+        note = f"{r['keypoints']} keypoints" if "keypoints" in r else ""
+        lines.append(
+            f"| {r['config']} | {r['size']} | {r['backend']} | {r['median_ms']:.1f} | {g} | {p} | {note} |"
+        )
+    if result["int8_mma"]:
+        lines += [
+            "",
+            "| config | weights | MMA@3px fp32 | MMA@3px int8 | cost (fp32 - int8) | setup |",
+            "|---|---|---:|---:|---:|---|",
+        ]
+        for c, m in result["int8_mma"].items():
+            lines.append(
+                f"| {c} | {m['weights']} | {m['fp32']['mma']:.3f} | {m['int8']['mma']:.3f} | "
+                f"{m['cost']:+.3f} | {m['setup']} |"
+            )
+    lines += [
+        "",
+        "| config size | fp32 % of peak | >= 60 %? | int8 speed-up | int8 MMA cost | int8 target met? |",
+        "|---|---:|---|---:|---:|---|",
+    ]
+    for k, t in result["targets"].items():
+        sp = f"{t['int8_speedup']:.2f}x" if "int8_speedup" in t else ""
+        cost = f"{t['int8_mma_cost']:+.3f}" if t.get("int8_mma_cost") is not None else ""
+        met = ("yes" if t.get("int8_target_met") else "no") if "int8_speedup" in t else ""
+        lines.append(
+            f"| {k} | {t['fp32_pct_peak']:.0f} | {'yes' if t['fp32_ge_60pct'] else 'no'} | {sp} | {cost} | {met} |"
+        )
+    return "\n".join(lines)
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.list:
+        from ride_vo.ride.network import describe_configs, format_config_table
+
+        print(format_config_table(describe_configs()))
+        return 0
+    result = run_benchmark(args)
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    args.output.write_text(json.dumps(result, indent=2) + "\n")
+    table = markdown_table(result)
+    print()
+    print(table)
+    if args.markdown:
+        args.markdown.parent.mkdir(parents=True, exist_ok=True)
+        args.markdown.write_text(table + "\n")
+    print(f"\nwrote {args.output}" + (f" and {args.markdown}" if args.markdown else ""))
+    return 0

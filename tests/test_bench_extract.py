@@ -1,0 +1,90 @@
+"""``ride-vo bench extract`` on a tiny network and generated frames (seconds, not timing)."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from ride_vo.cli import main as cli_main
+
+
+def _frames(folder, ids, size=(96, 96)):
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for i in ids:
+        img = cv2.GaussianBlur(rng.integers(0, 256, size[::-1], dtype=np.uint8), (0, 0), 2.0)
+        img = cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX)
+        cv2.imwrite(str(folder / f"frame_{i:05d}.jpg"), img)
+    return folder
+
+
+def test_bench_extract_tiny_end_to_end(tmp_path, capsys):
+    pytest.importorskip("torch")
+    pytest.importorskip("e2cnn")
+    pytest.importorskip("onnx")
+    frames = _frames(tmp_path / "left", [1, 100, 101, 120])
+    out = tmp_path / "b.json"
+    argv = [
+        "bench",
+        "extract",
+        "--configs",
+        "ride-tiny",
+        "--sizes",
+        "96x96,64x64",
+        "--reps",
+        "1",
+        "--frames",
+        str(frames),
+        "--calib-frames",
+        "2",
+        "--calib-size",
+        "96x96",
+        "--mma-frames",
+        "120",
+        "--mma-angles",
+        "90,180",
+        "--mma-size",
+        "96x96",
+        "--model-dir",
+        str(tmp_path / "none"),
+        "-o",
+        str(out),
+        "--markdown",
+        str(tmp_path / "b.md"),
+    ]
+    assert cli_main(argv) == 0
+    res = json.loads(out.read_text())
+    backends = {(r["config"], r["size"], r["backend"]) for r in res["rows"]}
+    for b in (
+        "torch eager fp32",
+        "onnxruntime fp32",
+        "onnxruntime fp32 dense",
+        "onnxruntime int8",
+        "extract total fp32",
+    ):
+        assert ("ride-tiny", "96x96", b) in backends and ("ride-tiny", "64x64", b) in backends
+    assert {"sift", "orb"} <= {r["config"] for r in res["rows"]}
+    assert res["peak_gflops"]["peak"] > 0
+    assert all(r["median_ms"] > 0 for r in res["rows"])
+    mm = res["int8_mma"]["ride-tiny"]
+    # exact 90/180-degree equivariance: even random weights match rotated copies well
+    assert mm["fp32"]["mma"] > 0.8 and mm["fp32"]["pairs"] == 2
+    assert "ride-tiny 96x96" in res["targets"]
+    assert "| ride-tiny | 96x96 | onnxruntime int8 |" in (tmp_path / "b.md").read_text()
+
+
+def test_bench_without_action_lists_actions(capsys):
+    assert cli_main(["bench"]) == 2
+    assert "extract" in capsys.readouterr().out
+
+
+def test_bench_actions_are_discovered_without_torch():
+    import subprocess
+    import sys
+
+    code = "import sys; from ride_vo.benchmarks import actions; print(sorted(actions()), 'torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert "'extract'" in out.stdout and out.stdout.strip().endswith("False")
