@@ -902,7 +902,21 @@ class Tracker:
         bar = tqdm(indices, disable=not self.progress, unit="frame", dynamic_ncols=True, leave=True)
         try:
             for k, i in enumerate(bar):
-                rec = self.step(i)
+                try:
+                    rec = self.step(i)
+                except (KeyboardInterrupt, InputError):
+                    raise
+                except Exception as e:  # never crash mid-run: record the frame as lost
+                    log.warning(
+                        "frame %d: %s: %s",
+                        i,
+                        type(e).__name__,
+                        e,
+                        exc_info=log.isEnabledFor(logging.DEBUG),
+                    )
+                    rec = FrameRecord(
+                        i, float("nan"), "lost", f"internal error: {type(e).__name__}: {e}"
+                    )
                 self.frames.append(rec)
                 self.frames_by_index[i] = rec
                 if self.progress:

@@ -142,3 +142,45 @@ def test_image_checks():
     assert image_problem(textured, cfg) == ""
     assert image_problem(np.zeros((64, 80), np.uint8), cfg) == "black frame"
     assert image_problem(np.full((64, 80), 128, np.uint8), cfg) == "flat frame"
+
+
+def test_interrupted_run_leaves_valid_partial_outputs(tmp_path, monkeypatch):
+    from ride_vo import tracker as trk
+
+    root, _ = make_sequence(tmp_path / "seq", n_frames=5)
+    orig = trk.Tracker.step
+
+    def step(self, i):
+        if i == 3:
+            raise KeyboardInterrupt
+        return orig(self, i)
+
+    monkeypatch.setattr(trk.Tracker, "step", step)
+    out = tmp_path / "out"
+    with pytest.raises(KeyboardInterrupt):
+        track(open_sequence(root), TrackerConfig(features="orb", record=True), out)
+    s = json.loads((out / outputs.SUMMARY).read_text())
+    assert s["status"] == "interrupted" and s["frames_processed"] == 3
+    stamps, _ = read_tum(out / outputs.TRAJECTORY)
+    assert len(stamps) == 3
+    assert len(outputs.read_ply_points(out / outputs.POINTS)) > 0
+    from ride_vo.recording import rrd_entities
+
+    assert "/world/camera" in rrd_entities(out / outputs.RECORDING)
+
+
+def test_an_internal_error_on_one_frame_does_not_stop_the_run(tmp_path, monkeypatch):
+    from ride_vo import tracker as trk
+
+    root, _ = make_sequence(tmp_path / "seq", n_frames=4)
+    orig = trk.Tracker.step
+
+    def step(self, i):
+        if i == 2:
+            raise RuntimeError("boom")
+        return orig(self, i)
+
+    monkeypatch.setattr(trk.Tracker, "step", step)
+    res = track(open_sequence(root), TrackerConfig(features="orb", record=False), tmp_path / "out")
+    assert res.summary["frames_posed"] == 3
+    assert "boom" in res.summary["lost_frames"][0]["reason"]
