@@ -264,15 +264,7 @@ class Scene:
         """Camera-frame rays (N, 3) with z = 1 (so the ray parameter is z-depth)."""
         K, D = self._KD(cam)
         if np.any(D != 0):
-            und = cv2.undistortPointsIter(
-                pix.reshape(-1, 1, 2).astype(np.float64),
-                K,
-                D,
-                None,
-                None,
-                (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12),
-            ).reshape(-1, 2)
-            xn, yn = und[:, 0], und[:, 1]
+            xn, yn = _undistort((pix[:, 0] - K[0, 2]) / K[0, 0], (pix[:, 1] - K[1, 2]) / K[1, 1], D)
         else:
             xn = (pix[:, 0] - K[0, 2]) / K[0, 0]
             yn = (pix[:, 1] - K[1, 2]) / K[1, 1]
@@ -441,6 +433,30 @@ def _distort(xn: np.ndarray, yn: np.ndarray, D: np.ndarray) -> tuple[np.ndarray,
     xd = xn * radial + 2 * p1 * xn * yn + p2 * (r2 + 2 * xn * xn)
     yd = yn * radial + p1 * (r2 + 2 * yn * yn) + 2 * p2 * xn * yn
     return xd, yd
+
+
+def _undistort(
+    xd: np.ndarray, yd: np.ndarray, D: np.ndarray, iterations: int = 200
+) -> tuple[np.ndarray, np.ndarray]:
+    """Invert :func:`_distort` by fixed-point iteration (converges to ~1e-12 for the
+    mild distortion used here)."""
+    k1, k2, p1, p2, k3 = (list(D) + [0.0] * 5)[:5]
+    xn, yn = xd.copy(), yd.copy()
+    for _ in range(iterations):
+        r2 = xn * xn + yn * yn
+        radial = 1 + k1 * r2 + k2 * r2 * r2 + k3 * r2**3
+        dx = 2 * p1 * xn * yn + p2 * (r2 + 2 * xn * xn)
+        dy = p1 * (r2 + 2 * yn * yn) + 2 * p2 * xn * yn
+        xn_new = (xd - dx) / radial
+        yn_new = (yd - dy) / radial
+        done = (
+            np.max(np.abs(xn_new - xn), initial=0) < 1e-14
+            and np.max(np.abs(yn_new - yn), initial=0) < 1e-14
+        )
+        xn, yn = xn_new, yn_new
+        if done:
+            break
+    return xn, yn
 
 
 def _sample(img: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:

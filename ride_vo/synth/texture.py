@@ -114,7 +114,7 @@ def _vessel_mask(
     size_mm = (n - 1) * texel
     ntrees = max(1, int(trees_per_100mm2 * (size_mm / 100.0) ** 2 * 10))
     step = 0.35  # mm per walk step
-    min_w = 0.06  # mm: thinner branches stop
+    min_w = max(0.06, 0.5 * texel)  # mm: thinner branches stop (invisible at this texel)
     polylines: list[tuple[np.ndarray, float]] = []
     for _ in range(ntrees):
         stack = [(rng.uniform(0, size_mm, 2), rng.uniform(0, 2 * np.pi), rng.uniform(*width_mm))]

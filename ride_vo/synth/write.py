@@ -52,7 +52,9 @@ def _tiff_bytes(arr: np.ndarray) -> bytes:
     import tifffile
 
     buf = io.BytesIO()
-    tifffile.imwrite(buf, np.ascontiguousarray(arr, np.float32), compression="zlib")
+    tifffile.imwrite(
+        buf, np.ascontiguousarray(arr, np.float32), compression="zlib", photometric="rgb"
+    )
     return buf.getvalue()
 
 
@@ -211,7 +213,12 @@ class ScaredWriter:
         if self.depth or f.index == 0:
             left_xyz, right_xyz = scene_points(self.scene, f)
             if f.index == 0:
-                tifffile.imwrite(self.root / "left_depth_map.tiff", left_xyz, compression="zlib")
+                tifffile.imwrite(
+                    self.root / "left_depth_map.tiff",
+                    left_xyz,
+                    compression="zlib",
+                    photometric="rgb",
+                )
             if self.points_tar is not None:
                 self._add_member(
                     self.points_tar,
