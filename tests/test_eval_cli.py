@@ -140,7 +140,8 @@ def test_eval_pose_stereo_and_rolled_temporal(stereo_seq, tmp_path):
     assert "## Per group" in md and "gap 2, roll 90" in md
 
 
-def test_eval_tracking_synthetic_beats_standing_still(tmp_path):
+@pytest.mark.parametrize("kind", ["render", "warp"])
+def test_eval_tracking_synthetic(tmp_path, kind):
     from ride_vo.eval.tracking import labels_xy, read_labels
 
     out = tmp_path / "trk"
@@ -150,6 +151,8 @@ def test_eval_tracking_synthetic_beats_standing_still(tmp_path):
             "tracking",
             "--synthetic",
             str(data),
+            "--synthetic-kind",
+            kind,
             "--synthetic-frames",
             "41",
             "--synthetic-size",
@@ -166,18 +169,16 @@ def test_eval_tracking_synthetic_beats_standing_still(tmp_path):
     labels = read_labels(data / "labels.pkl")
     assert list(labels) == ["000010", "000020", "000030", "000040"]
     res = json.loads((out / "results.json").read_text())["results"]["sift:mnn"]
-    ref = labels_xy(labels["000010"])[0]
-    still = (
-        np.mean(
-            [
-                np.linalg.norm(labels_xy(v)[0] - ref, axis=1).mean()
-                for v in list(labels.values())[1:]
-            ]
-        )
-        / 180
-    )
     assert len(res["per_point"]) == 20
-    assert res["mean_error"] < 0.5 * still
+    if kind == "warp":  # an easy 2D deformation: matching must beat assuming no motion
+        ref = labels_xy(labels["000010"])[0]
+        moved = [np.linalg.norm(labels_xy(v)[0] - ref, axis=1) for v in list(labels.values())[1:]]
+        still = float(np.nanmean(np.concatenate(moved))) / 180
+        assert res["mean_error"] < 0.5 * still
+    else:  # rendered 3D tissue: labels are exact projections, hidden ones marked missing
+        first = labels_xy(labels["000010"])[1]
+        assert first.all()
+        assert res["mean_error"] is not None
     assert (out / "tracking_per_point.png").is_file()
 
 

@@ -117,6 +117,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--synthetic-size", default="640x480", help="WxH of --synthetic (default 640x480)"
     )
     p.add_argument("--seed", type=int, default=0, help="seed of --synthetic")
+    p.add_argument(
+        "--synthetic-kind",
+        choices=["render", "warp"],
+        default="render",
+        help="render: breathing tissue from ride_vo.synth (3D, camera moves, labelled frames "
+        "only); warp: a textured image under a smooth 2D deformation (all frames)",
+    )
     _methods_args(p, ["sift", "orb"], ["mnn"])
 
     p = sub.add_parser("traj", help="ATE / RPE of a trajectory against ground truth")
@@ -418,9 +425,14 @@ def _tracking(args, out: Path) -> str:
             raise InputError(f"--synthetic-size {args.synthetic_size!r}: want WxH") from None
         if args.synthetic_frames < 21:
             raise InputError("--synthetic-frames: need at least 21 (two labelled frames)")
-        T.write_deforming_sequence(
-            args.synthetic, size=(w, h), n_frames=args.synthetic_frames, seed=args.seed
-        )
+        if args.synthetic_kind == "render":
+            T.write_synth_super(
+                args.synthetic, n_frames=args.synthetic_frames, size=(w, h), seed=args.seed
+            )
+        else:
+            T.write_deforming_sequence(
+                args.synthetic, size=(w, h), n_frames=args.synthetic_frames, seed=args.seed
+            )
         data = Path(args.synthetic)
     elif args.data:
         data = Path(args.data)

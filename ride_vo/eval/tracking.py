@@ -180,17 +180,26 @@ def tracking_benchmark(
             errors[r] = e
             if progress:
                 progress(1)
-        with np.errstate(invalid="ignore"):
-            per_point = np.nanmean(errors, axis=0) if np.isfinite(errors).any() else errors[0]
+        per_point = _nanmean(errors, axis=0)
         out[m.label] = {
-            "mean_error": float(np.nanmean(errors)) if np.isfinite(errors).any() else None,
+            "mean_error": float(_nanmean(errors)) if np.isfinite(errors).any() else None,
             "per_point": per_point.tolist(),
-            "per_frame": {k: float(np.nanmean(errors[r])) for r, k in enumerate(keys[1:])},
+            "per_frame": {k: float(_nanmean(errors[r])) for r, k in enumerate(keys[1:])},
             "mean_matches": float(np.mean(n_matches)),
             "image_height": int(height),
             "gms": bool(gms),
         }
     return out
+
+
+def _nanmean(a: np.ndarray, axis: int | None = None):
+    """nanmean that returns NaN for all-NaN slices without a warning."""
+    a = np.asarray(a, np.float64)
+    ok = np.isfinite(a)
+    n = ok.sum(axis=axis)
+    s = np.where(ok, a, 0.0).sum(axis=axis)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(n > 0, s / np.maximum(n, 1), np.nan)
 
 
 # ---- a deforming sequence with known points ---------------------------------------------
@@ -289,3 +298,80 @@ def write_deforming_sequence(folder: str | Path, **kwargs) -> Path:
     """:func:`make_deforming_sequence` written in SuPeR's layout (see its options)."""
     frames, labels = make_deforming_sequence(**kwargs)
     return write_super_layout(folder, frames, labels)
+
+
+def make_synth_super(
+    n_frames: int = 201,
+    size: tuple[int, int] = (640, 480),
+    label_every: int = 10,
+    n_points: int = 20,
+    seed: int = 0,
+    motion: str = "gentle",
+    breathing_mm: float = 2.5,
+    progress: Callable[[int], None] | None = None,
+) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
+    """Labelled frames of a rendered deforming tissue scene (:mod:`ride_vo.synth`).
+
+    Returns ``({frame: BGR image}, {frame: (n_points, 2) pixels, NaN where hidden})`` for
+    frames ``label_every, 2 * label_every, ...`` below ``n_frames``. The tracked points are
+    material points of the breathing tissue picked on a grid in the first labelled frame;
+    at every labelled frame they are re-projected exactly (``Scene.surface_point`` +
+    ``Scene.project``) and marked missing when outside the image or occluded (a ray cast
+    at the projection hits another material point).
+    """
+    from ride_vo.synth import Scene, SynthConfig
+
+    cfg = SynthConfig(
+        frames=n_frames,
+        size=size,
+        seed=seed,
+        motion=motion,
+        deform="breathing",
+        breathing_mm=breathing_mm,
+    )
+    scene = Scene(cfg)
+    w, h = size
+    keys = list(range(label_every, n_frames, label_every))
+    if len(keys) < 2:
+        raise InputError(f"need at least two labelled frames: n_frames {n_frames} too small")
+    gx = max(1, int(np.ceil(np.sqrt(n_points * w / h))))
+    gy = int(np.ceil(n_points / gx))
+    xs = np.linspace(0.2 * w, 0.8 * w, gx)
+    ys = np.linspace(0.2 * h, 0.8 * h, gy)
+    pix0 = np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2)[:n_points]
+    uv, _ = scene.raycast(keys[0], pix0)
+    frames, labels = {}, {}
+    for k in keys:
+        X = scene.surface_point(k, uv[:, 0], uv[:, 1])
+        px, _ = scene.project(k, X)
+        inside = np.all(np.isfinite(px), 1) & (px[:, 0] >= 0) & (px[:, 1] >= 0)
+        inside &= (px[:, 0] <= w - 1) & (px[:, 1] <= h - 1)
+        seen = np.full(len(px), False)
+        if inside.any():
+            uv_k, _ = scene.raycast(k, px[inside])
+            seen[inside] = np.linalg.norm(uv_k - uv[inside], axis=1) < 0.05  # mm
+        px[~(inside & seen)] = np.nan
+        labels[k] = px
+        frames[k] = scene.render(k).left
+        if progress:
+            progress(1)
+    return frames, labels
+
+
+def write_synth_super(folder: str | Path, **kwargs) -> Path:
+    """:func:`make_synth_super` written in SuPeR's layout (labelled frames only; hidden
+    points as (0, 0, 0), which the protocol skips)."""
+    frames, labels = make_synth_super(**kwargs)
+    folder = Path(folder)
+    (folder / "rgb").mkdir(parents=True, exist_ok=True)
+    for k, img in frames.items():
+        if not cv2.imwrite(str(frame_path(folder, k)), img):
+            raise InputError(f"{frame_path(folder, k)}: cannot write image")
+    gt = {}
+    for k, p in labels.items():
+        hpts = np.c_[p, np.ones(len(p))]
+        hpts[~np.all(np.isfinite(p), 1)] = 0.0
+        gt[f"{k:06d}"] = hpts
+    with open(folder / "labels.pkl", "wb") as fh:
+        pickle.dump(gt, fh)
+    return folder

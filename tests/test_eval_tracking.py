@@ -1,0 +1,75 @@
+"""SuPeR protocol pieces with known answers."""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+
+from ride_vo.errors import InputError
+from ride_vo.eval import tracking as T
+
+
+def test_move_points_uses_the_mean_motion_of_the_four_nearest_matches():
+    kp_ref = np.array([[0, 0], [1, 0], [0, 1], [1, 1], [50, 50]], float)
+    motion = np.array([[1, 0], [3, 0], [1, 2], [3, 2], [100, 100]], float)
+    out = T.move_points([[0.5, 0.5]], kp_ref, kp_ref + motion)
+    assert np.allclose(out, [[0.5 + 2.0, 0.5 + 1.0]])  # the far match is ignored
+    # fewer matches than 4: all of them; none: NaN
+    assert np.allclose(T.move_points([[0, 0]], kp_ref[:1], kp_ref[:1] + 5), [[5, 5]])
+    assert np.isnan(T.move_points([[0, 0]], np.zeros((0, 2)), np.zeros((0, 2)))).all()
+
+
+def test_labels_homogeneous_and_missing(tmp_path):
+    lab = np.array([[20.0, 10.0, 1.0], [40.0, 30.0, 2.0], [0.0, 0.0, 0.0], [-1.0, 5.0, 1.0]])
+    xy, ok = T.labels_xy(lab)
+    assert ok.tolist() == [True, True, False, False]
+    assert np.allclose(xy[:2], [[20, 10], [20, 15]])
+    # a pickle holding {'gt': {...}} or the dict itself
+    for obj in ({"gt": {"000020": lab, "000010": lab}}, {"000010": lab, "000020": lab}):
+        p = tmp_path / "labels.pkl"
+        p.write_bytes(pickle.dumps(obj))
+        assert list(T.read_labels(p)) == ["000010", "000020"]
+    (tmp_path / "bad.pkl").write_bytes(b"not a pickle")
+    with pytest.raises(InputError, match="bad.pkl"):
+        T.read_labels(tmp_path / "bad.pkl")
+
+
+def test_benchmark_with_a_perfect_tracker_scores_zero():
+    """A 'method' whose keypoints are exactly the labelled points gives zero error."""
+    from ride_vo.features.base import Features
+
+    rng = np.random.default_rng(0)
+    base = rng.uniform(20, 180, (60, 2))
+    labels = {}
+    pos = {}
+    for k, key in enumerate(["000010", "000020", "000030"]):
+        pos[key] = base + [3.0 * k, -2.0 * k]  # everything translates
+        labels[key] = np.c_[pos[key][:20], np.ones(20)]
+
+    class Perfect:
+        label = "perfect"
+
+        def extract(self, img):
+            key = f"{int(img[0, 0]):06d}"
+            kp = pos[key].astype(np.float32)
+            return Features(
+                kp,
+                np.ones(len(kp), np.float32),
+                np.eye(len(kp), dtype=np.float32),
+                np.full(len(kp), np.nan, np.float32),
+                (200, 200),
+            )
+
+        def match(self, f0, f1):
+            return np.stack([np.arange(len(f0))] * 2, 1)
+
+    def frames(key):
+        img = np.zeros((200, 200), np.uint8)
+        img[0, 0] = int(key)
+        return img
+
+    res = T.tracking_benchmark(frames, labels, [Perfect()], gms=False)["perfect"]
+    assert res["mean_error"] == pytest.approx(0.0, abs=1e-6)
+    assert len(res["per_point"]) == 20 and list(res["per_frame"]) == ["000020", "000030"]
