@@ -120,3 +120,22 @@ def test_cli_info_lists_configurations(capsys):
     out = capsys.readouterr().out
     for name in ("ride", "ride-l", "ride-t", "silk"):
         assert f"\n{name} " in out
+
+
+def test_checkpoint_of_the_trainer_layout_loads_with_its_info(tmp_path):
+    """The training loop's checkpoints carry top-level keys instead of 'info'."""
+    m = _trained_like()
+    ex.save_checkpoint(m, tmp_path / "x.pt")
+    ck = torch.load(tmp_path / "x.pt", weights_only=False)
+    del ck["info"]
+    ck.update(
+        {
+            "iteration": 50,
+            "best": [0.5, 10],
+            "torch_rng": torch.get_rng_state(),
+            "optimizer": {"state": {}},
+        }
+    )
+    torch.save(ck, tmp_path / "t.pt")
+    loaded = ex.load_checkpoint(tmp_path / "t.pt")
+    assert loaded.checkpoint_info == {"iteration": 50, "best": [0.5, 10]}

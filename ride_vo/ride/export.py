@@ -141,8 +141,22 @@ def load_checkpoint(path: str | Path) -> nn.Module:
     ``info`` dict attached as ``model.checkpoint_info``."""
     ckpt = read_checkpoint(path)
     model = model_from_checkpoint_dict(ckpt, f"checkpoint {path}")
-    model.checkpoint_info = dict(ckpt.get("info") or {})
+    model.checkpoint_info = checkpoint_info(ckpt)
     return model
+
+
+def checkpoint_info(ckpt: dict) -> dict:
+    """``ckpt['info']`` plus the JSON-friendly top-level training keys of other writers'
+    checkpoints (``iteration``, ``best``, ``elapsed_s``, ``data``, ``train_config``)."""
+    info = dict(ckpt.get("info") or {})
+    for key in ("iteration", "best", "elapsed_s", "data", "train_config"):
+        if key in ckpt and key not in info:
+            try:
+                json.dumps(ckpt[key])
+            except (TypeError, ValueError):
+                continue
+            info[key] = ckpt[key]
+    return info
 
 
 # ---- ONNX --------------------------------------------------------------------------------
