@@ -104,3 +104,29 @@ def test_umeyama_recovers_similarity():
     A, s = g.umeyama_alignment(X, Y, with_scale=True)
     assert s == pytest.approx(2.0)
     assert np.allclose(A[:3, :3], T[:3, :3], atol=1e-9)
+
+
+def test_stereo_depth_sgbm_and_sparse_match_rendered_truth(tmp_path):
+    from tracker_scene import make_sequence
+
+    from ride_vo.datasets import open_sequence
+    from ride_vo.features import load_extractor
+    from ride_vo.stereo_depth import keypoint_depth_sgbm, keypoint_depth_sparse, sample_map
+
+    root, _ = make_sequence(tmp_path / "s", n_frames=1, depth=True)
+    seq = open_sequence(root)
+    r = seq.rectification
+    fr = seq[0]
+    L, R = r.rectify_pair(fr.left, fr.right)
+    ex = load_extractor("sift", max_keypoints=800)
+    fl = ex(L)
+    truth = sample_map(r.rectify_depth(fr.depth_mm), fl.keypoints)
+    z, coverage = keypoint_depth_sgbm(L, R, fl.keypoints, r.K[0, 0], r.baseline_mm)
+    ok = np.isfinite(z) & np.isfinite(truth)
+    assert ok.mean() > 0.5 and 0.3 < coverage <= 1.0
+    rel = np.abs(z[ok] - truth[ok]) / truth[ok]
+    assert np.median(rel) < 0.02  # measured ~0.007
+    zs = keypoint_depth_sparse(fl, ex(R), r.K[0, 0], r.baseline_mm)
+    ok = np.isfinite(zs) & np.isfinite(truth)
+    assert ok.sum() > 100
+    assert np.median(np.abs(zs[ok] - truth[ok]) / truth[ok]) < 0.03

@@ -184,3 +184,15 @@ def test_an_internal_error_on_one_frame_does_not_stop_the_run(tmp_path, monkeypa
     res = track(open_sequence(root), TrackerConfig(features="orb", record=False), tmp_path / "out")
     assert res.summary["frames_posed"] == 3
     assert "boom" in res.summary["lost_frames"][0]["reason"]
+
+
+def test_dataset_depth_is_used_when_present(tmp_path):
+    root, truth = make_sequence(tmp_path / "seq", n_frames=4, depth=True)
+    seq = open_sequence(root)
+    assert seq[0].depth_mm is not None
+    res = track(seq, TrackerConfig(features="sift", record=False), tmp_path / "out")
+    s = res.summary
+    # exact depth everywhere: (almost) every keypoint gets a 3D point, no SGBM holes
+    assert s["depth"]["dense_coverage_mean"] > 0.99
+    assert s["depth"]["keypoints_with_depth_mean"] > 0.9
+    assert s["accuracy"]["ate_se3_rmse_mm"] < 0.03  # measured 0.007 mm (SGBM: ~0.05 mm)

@@ -42,8 +42,8 @@ def _height(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return 50.0 + 3.0 * np.sin(x / 9.0) * np.cos(y / 11.0) + 0.05 * x
 
 
-def render(tex: np.ndarray, T_wc: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Gray uint8 image of the surface seen by a camera at ``T_wc`` (mm)."""
+def render(tex: np.ndarray, T_wc: np.ndarray, K: np.ndarray, with_depth: bool = False):
+    """Gray uint8 image of the surface seen by a camera at ``T_wc`` (mm) (and its z-depth, mm)."""
     u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
     rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
     d = rays @ T_wc[:3, :3].T
@@ -57,7 +57,9 @@ def render(tex: np.ndarray, T_wc: np.ndarray, K: np.ndarray) -> np.ndarray:
     mx = ((p[..., 0] - TEX_MM[0]) * scale).astype(np.float32)
     my = ((p[..., 1] - TEX_MM[0]) * scale).astype(np.float32)
     img = cv2.remap(tex, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-    return np.clip(img, 0, 255).astype(np.uint8)
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    # camera rays have z = 1, so the ray parameter is the z-depth
+    return (img, t.astype(np.float32)) if with_depth else img
 
 
 def make_sequence(
@@ -68,8 +70,9 @@ def make_sequence(
     black: tuple[int, ...] = (),
     corrupt: tuple[int, ...] = (),
     seed: int = 0,
+    depth: bool = False,
 ) -> tuple[Path, np.ndarray]:
-    """Write the sequence; returns (folder, ground-truth T_wc (n,4,4) mm)."""
+    """Write the sequence (``depth``: also depth/<stem>.npy, mm); returns (folder, T_wc (n,4,4) mm)."""
     root = Path(root)
     (root / "left").mkdir(parents=True, exist_ok=True)
     (root / "right").mkdir(parents=True, exist_ok=True)
@@ -91,7 +94,11 @@ def make_sequence(
         T = g.se3(R, [step_mm * i, 0.5 * np.sin(0.5 * i), -0.1 * step_mm * i + 0.02 * i * i])
         poses.append(T)
         right_pose = T @ g.se3(np.eye(3), [BASELINE, 0, 0])
-        left, right = render(tex, T, K), render(tex, right_pose, K)
+        left, z = render(tex, T, K, with_depth=True)
+        right = render(tex, right_pose, K)
+        if depth:
+            (root / "depth").mkdir(exist_ok=True)
+            np.save(root / "depth" / f"frame_{i:04d}.npy", z)
         if i in black:
             left[:] = 0
             right[:] = 0

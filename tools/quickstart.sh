@@ -3,7 +3,17 @@
 # Writes runs/<sample-name>/: trajectory.txt, keyframes.txt, points.ply, summary.json and
 # run.rrd (open it with `.venv/bin/rerun runs/<sample-name>/run.rrd`).
 # Extra arguments go to `ride-vo run`, e.g. `bash tools/quickstart.sh --features orb`.
+# Without a bundled sample in sequences/, a small synthetic sequence is rendered first.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash tools/install.sh
-.venv/bin/ride-vo run "$@"
+if compgen -G "sequences/*/left" > /dev/null; then
+    .venv/bin/ride-vo run "$@"
+else
+    sample=runs/quickstart_synth
+    if [ ! -f "$sample/groundtruth.txt" ]; then
+        echo "no sample in sequences/: rendering a synthetic one into $sample"
+        .venv/bin/ride-vo synth "$sample" --frames 30 --size 320x256 --no-depth -q
+    fi
+    .venv/bin/ride-vo run "$sample" "$@"
+fi
