@@ -38,7 +38,7 @@ def make_texture(
     mm = 1.0 / texel  # texels per mm
 
     # --- base colour: pink-red with pale (fascia/fat) and dark-red patches -------------
-    base = np.array([100, 92, 192], np.float32)  # BGR, sRGB
+    base = np.array([108, 98, 188], np.float32)  # BGR, sRGB
     pale = np.array([165, 162, 208], np.float32)
     dark = np.array([84, 70, 160], np.float32)
     hue_shift = rng.uniform(-1, 1, 3).astype(np.float32) * np.array([10, 10, 8], np.float32)
