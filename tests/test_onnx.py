@@ -176,3 +176,25 @@ def test_runtime_module_imports_without_torch():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False False"
+
+
+def test_extractor_orientation_convention_under_rot90(tiny):
+    """np.rot90 (counter-clockwise as displayed) moves pixel (x, y) to (y, W - 1 - x) and
+    adds 90 degrees to the orientation; aligned descriptors stay the same."""
+    path = tiny[1]
+    rng = np.random.default_rng(9)
+    img = cv2.GaussianBlur(rng.integers(0, 256, (80, 100), dtype=np.uint8), (0, 0), 1.5)
+    img = cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX)
+    ex = RideExtractor(path, max_keypoints=60)
+    f0, f1 = ex(img), ex(np.ascontiguousarray(np.rot90(img)))
+    W = img.shape[1]
+    mapped = np.stack([f0.keypoints[:, 1], W - 1 - f0.keypoints[:, 0]], 1)
+    d = np.linalg.norm(mapped[:, None] - f1.keypoints[None], axis=2)
+    j = d.argmin(1)
+    same = d[np.arange(len(j)), j] < 1e-3
+    assert same.mean() > 0.9  # top-k sets agree up to ties at the cut
+    dori = (f1.orientations[j] - f0.orientations)[same] % 360
+    ok = dori == 90
+    assert ok.mean() > 0.9
+    cos = (f0.descriptors[same][ok] * f1.descriptors[j[same]][ok]).sum(1)
+    assert cos.min() > 0.999

@@ -333,10 +333,15 @@ def run_benchmark(args: argparse.Namespace, log: Callable[[str], None] = print) 
         result["machine"]["torch"] = torch.__version__
     except ImportError:
         torch = None
-    log("measuring matmul peak ...")
-    peak = matmul_peak_gflops(threads=threads)
-    result["peak_gflops"] = peak
-    log(f"peak float32 matmul: {peak['peak']:.1f} GFLOP/s ({peak})")
+    peaks: list[dict] = []
+
+    def measure_peak(when: str) -> None:
+        pk = matmul_peak_gflops(threads=threads)
+        pk["when"] = when
+        peaks.append(pk)
+        log(f"float32 matmul ({when}): {pk['peak']:.1f} GFLOP/s")
+
+    measure_peak("start")
 
     def add(config, size, backend, secs, macs=None, **extra):
         med = statistics.median(secs)
@@ -349,10 +354,9 @@ def run_benchmark(args: argparse.Namespace, log: Callable[[str], None] = print) 
         }
         if macs:
             row["gflops"] = 2 * macs / med / 1e9
-            row["pct_peak"] = 100 * row["gflops"] / peak["peak"]
         row.update(extra)
         result["rows"].append(row)
-        g = f" {row['gflops']:7.1f} GFLOP/s ({row['pct_peak']:.0f}% of peak)" if macs else ""
+        g = f" {row['gflops']:7.1f} GFLOP/s" if macs else ""
         log(f"{config:8} {row['size']:>8} {backend:24} {row['median_ms']:9.1f} ms{g}")
 
     calib_n = max(1, args.calib_frames)
@@ -446,6 +450,7 @@ def run_benchmark(args: argparse.Namespace, log: Callable[[str], None] = print) 
                     f"{cfg_name}: MMA@3px fp32 {mm['fp32']['mma']:.3f} int8 {mm['int8']['mma']:.3f} "
                     f"cost {mm['cost']:+.3f} ({time.perf_counter() - t:.0f} s)"
                 )
+            measure_peak(f"after {cfg_name}")
     if not args.no_classical:
         cv2.setNumThreads(threads)
         sift = cv2.SIFT_create()
@@ -461,6 +466,13 @@ def run_benchmark(args: argparse.Namespace, log: Callable[[str], None] = print) 
                     time_call(partial(det.detectAndCompute, img, None), reps),
                     keypoints=n,
                 )
+    measure_peak("end")
+    best = max(peaks, key=lambda p: p["peak"])
+    result["peak_gflops"] = dict(best)
+    result["peak_measurements"] = peaks
+    for row in result["rows"]:
+        if "gflops" in row:
+            row["pct_peak"] = 100 * row["gflops"] / best["peak"]
     result["machine"]["loadavg_end"] = os.getloadavg()
     result["targets"] = check_targets(result)
     return result
@@ -496,8 +508,12 @@ def check_targets(result: dict) -> dict:
 
 def markdown_table(result: dict) -> str:
     peak = result["peak_gflops"]
+    all_peaks = ", ".join(
+        f"{p['when']} {p['peak']:.0f}" for p in result.get("peak_measurements", [])
+    )
     lines = [
-        f"Peak float32 matmul ({peak['n']}x{peak['n']}): {peak['peak']:.1f} GFLOP/s "
+        f"Peak float32 matmul ({peak['n']}x{peak['n']}, best of the run's measurements: {all_peaks}): "
+        f"{peak['peak']:.1f} GFLOP/s "
         f"(numpy {peak['numpy']:.1f}"
         + (f", torch {peak['torch']:.1f}" if "torch" in peak else "")
         + ").",
