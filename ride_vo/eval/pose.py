@@ -398,41 +398,55 @@ def pose_benchmark(
     "mean_matched", "failures", "n_pairs", "pairs": [...]}}``.
     """
     thresholds = [float(t) for t in thresholds]
-    out = {}
-    for m in methods:
-        rows = []
-        cache: dict[int, object] = {}
-        for p in pairs:
-            key = id(p.image0)
-            if key not in cache:  # the same first image recurs across rolls
-                cache = {key: m.extract(p.image0)}
-            f0 = cache[key]
-            f1 = m.extract(p.image1)
+    rows: dict[str, list[dict]] = {m.label: [] for m in methods}
+    cache: dict[tuple, object] = {}
+    for p in pairs:
+        # features are shared by methods with the same extractor (sift:mnn / sift:ratio)
+        # and by pairs with the same first image (rolls); only the current ones are kept
+        keep = {id(p.image0), id(p.image1)}
+        cache = {k: v for k, v in cache.items() if k[1] in keep}
+        for m in methods:
+            f0 = _cached(cache, m, p.image0)
+            f1 = _cached(cache, m, p.image1)
             idx = m.match(f0, f1)
             R, t, n_in = estimate_pair(
                 p, f0.keypoints[idx[:, 0]], f1.keypoints[idx[:, 1]], threshold_px=threshold_px
             )
-            err = pose_error(p.R, p.t, R, t)
-            rows.append(
+            rows[m.label].append(
                 {
                     "pair": p.name,
                     "group": group(p) if group else "all",
                     "detected": [len(f0), len(f1)],
                     "matched": int(len(idx)),
                     "inliers": int(n_in),
-                    "error_deg": err,
+                    "error_deg": pose_error(p.R, p.t, R, t),
                 }
             )
             if progress:
                 progress(1)
-        res = _summarise(rows, thresholds)
-        groups = {}
-        for g in dict.fromkeys(r["group"] for r in rows):
-            groups[g] = _summarise([r for r in rows if r["group"] == g], thresholds)
-        res["groups"] = groups
-        res["pairs"] = rows
-        out[m.label] = res
+    out = {}
+    for label, rs in rows.items():
+        res = _summarise(rs, thresholds)
+        res["groups"] = {
+            g: _summarise([r for r in rs if r["group"] == g], thresholds)
+            for g in dict.fromkeys(r["group"] for r in rs)
+        }
+        res["pairs"] = rs
+        out[label] = res
     return out
+
+
+def _cached(cache: dict, m, image: np.ndarray):
+    key = (extractor_key(m), id(image))
+    if key not in cache:
+        cache[key] = m.extract(image)
+    return cache[key]
+
+
+def extractor_key(m) -> str:
+    """Methods with equal keys produce identical features."""
+    opts = getattr(m, "options", {}) or {}
+    return f"{getattr(m, 'name', m.label)}|{sorted(opts.items())}"
 
 
 def _summarise(rows: list[dict], thresholds: list[float]) -> dict:

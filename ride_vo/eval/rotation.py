@@ -90,18 +90,25 @@ def rotation_benchmark(
     """
     angles = [float(a) for a in angles]
     eps = [float(e) for e in eps]
-    out: dict = {}
-    for m in methods:
-        pairs = []
-        for name, img in images:
-            gray = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-            f0 = m.extract(gray)
-            for a in angles:
-                tgt, H = rotate_keep_scale(gray, a)
-                f1 = m.extract(tgt)
+    from ride_vo.eval.pose import extractor_key
+
+    pairs_of: dict[str, list[dict]] = {m.label: [] for m in methods}
+    for name, img in images:
+        gray = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        src: dict[str, object] = {}
+        for a in angles:
+            tgt, H = rotate_keep_scale(gray, a)
+            dst: dict[str, object] = {}  # features shared by methods of one extractor
+            for m in methods:
+                k = extractor_key(m)
+                if k not in src:
+                    src[k] = m.extract(gray)
+                if k not in dst:
+                    dst[k] = m.extract(tgt)
+                f0, f1 = src[k], dst[k]
                 idx = m.match(f0, f1)
                 acc = matching_accuracy(f0.keypoints[idx[:, 0]], f1.keypoints[idx[:, 1]], H, eps)
-                pairs.append(
+                pairs_of[m.label].append(
                     {
                         "image": name,
                         "angle": a,
@@ -112,6 +119,9 @@ def rotation_benchmark(
                 )
                 if progress:
                     progress(1)
+    out: dict = {}
+    for m in methods:
+        pairs = pairs_of[m.label]
         per_angle = {
             a: mean_matching_accuracy([p["mma"] for p in pairs if p["angle"] == a]) for a in angles
         }
