@@ -48,6 +48,8 @@ def test_bench_extract_tiny_end_to_end(tmp_path, capsys):
         "90,180",
         "--mma-size",
         "96x96",
+        "--extras-configs",
+        "all",
         "--model-dir",
         str(tmp_path / "none"),
         "-o",

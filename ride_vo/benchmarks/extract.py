@@ -90,7 +90,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--no-torch", action="store_true", help="skip torch eager timing")
     p.add_argument("--no-int8", action="store_true", help="skip int8 quantization")
-    p.add_argument("--no-dense", action="store_true", help="skip the dense-output layout timing")
+    p.add_argument(
+        "--extras-configs",
+        default="ride-t",
+        help="configs also timed with the dense-output layout and the whole RideExtractor call "
+        "(comma list, 'all' or 'none'; default ride-t)",
+    )
     p.add_argument("--no-classical", action="store_true", help="skip SIFT/ORB")
     p.add_argument(
         "-o",
@@ -384,7 +389,11 @@ def run_benchmark(args: argparse.Namespace, log: Callable[[str], None] = print) 
                     f"({calib_n} calibration frames at {args.calib_size[0]}x{args.calib_size[1]})"
                 )
             s_raw = make_session(files["raw"], threads)
-            s_dense = None if args.no_dense else make_session(files["dense"], threads)
+            extras = args.extras_configs in (
+                "all",
+                cfg_name,
+            ) or cfg_name in args.extras_configs.split(",")
+            s_dense = make_session(files["dense"], threads) if extras else None
             s_int8 = make_session(int8_path, threads) if int8_path else None
             for size in sizes:
                 img = resize(base, size)
@@ -415,16 +424,17 @@ def run_benchmark(args: argparse.Namespace, log: Callable[[str], None] = print) 
                         time_call(partial(s_dense.run, None, {"image": x}), reps),
                         macs,
                     )
-                ex = RideExtractor(files["raw"], max_keypoints=10000, threads=threads)
-                ex.session = s_raw
-                add(
-                    cfg_name,
-                    size,
-                    "extract total fp32",
-                    time_call(partial(ex, img), reps),
-                    macs,
-                    note="RideExtractor call: preprocess + network + top-10000 + alignment",
-                )
+                if extras:
+                    ex = RideExtractor(files["raw"], max_keypoints=10000, threads=threads)
+                    ex.session = s_raw
+                    add(
+                        cfg_name,
+                        size,
+                        "extract total fp32",
+                        time_call(partial(ex, img), reps),
+                        macs,
+                        note="RideExtractor call: preprocess + network + top-10000 + alignment",
+                    )
                 if s_int8 is not None:
                     add(
                         cfg_name,
