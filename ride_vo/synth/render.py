@@ -281,10 +281,10 @@ class Scene:
         xs, ys = np.meshgrid(np.arange(w) - K[0, 2], np.arange(h) - K[1, 2])
         r = np.hypot(xs / (w / 2), ys / (h / 2)) / np.sqrt(2)  # 1 at the corners
         cos_a = K[0, 0] / np.sqrt(K[0, 0] ** 2 + xs**2 + ys**2)
-        return (cos_a**4 * np.clip(1 - 0.85 * r**2.0, 0.05, 1)).ravel()
+        return (cos_a**4 * np.clip(1 - 0.85 * r**2.0, 0.05, 1)).ravel().astype(np.float32)
 
     def _cast(
-        self, frame: int, cam: str, rays_cam: np.ndarray, coarse_steps: int = 24
+        self, frame: int, cam: str, rays_cam: np.ndarray, coarse_steps: int = 16
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Ray-cast camera rays (N, 3), z = 1 -> (uv (N, 2), depth (N,), hit points (N, 3))."""
         grid = self.grid(frame)
@@ -297,32 +297,46 @@ class Scene:
         dzs = np.where(ok, dz, 1.0)
         t0 = np.maximum((grid.zmin - 1e-3 - o[2]) / dzs, 1e-3)
         t1 = np.maximum((grid.zmax + 1e-3 - o[2]) / dzs, t0 + 1e-3)
-        # coarse march (float32 lookups) for the first sign change of G = z(t) - h(t)
-        ox = np.float32((o[0] + S.half) / S.step)
-        oy = np.float32((o[1] + S.half) / S.step)
-        sx = (d[:, 0] / S.step).astype(np.float32)
-        sy = (d[:, 1] / S.step).astype(np.float32)
-        dz32 = dz.astype(np.float32)
-        t0_32 = t0.astype(np.float32)
-        step32 = ((t1 - t0) / coarse_steps).astype(np.float32)
+        # coarse march (float32 lookups) for the first sign change of G = z(t) - h(t),
+        # backwards so that the last write is the first crossing; keeps G on both sides
+        dt = (t1 - t0) / coarse_steps
+        mx0 = ((o[0] + t0 * d[:, 0] + S.half) / S.step).astype(np.float32)
+        my0 = ((o[1] + t0 * d[:, 1] + S.half) / S.step).astype(np.float32)
+        dmx = (dt * d[:, 0] / S.step).astype(np.float32)
+        dmy = (dt * d[:, 1] / S.step).astype(np.float32)
+        g0 = (o[2] + t0 * dz).astype(np.float32)
+        dg = (dt * dz).astype(np.float32)
         n = rays_cam.shape[0]
         first = np.full(n, coarse_steps, np.int16)
-        for k in range(coarse_steps, 0, -1):  # backwards: the last write is the first hit
-            tk = t0_32 + step32 * np.float32(k)
-            G = np.float32(o[2]) + tk * dz32 - _sample(grid.h32, ox + tk * sx, oy + tk * sy)
-            first[G >= 0] = k
-        dt = (t1 - t0) / coarse_steps
+        Ga = np.full(n, -1.0, np.float32)
+        Gb = np.full(n, 1.0, np.float32)
+        G_next = None
+        for k in range(coarse_steps, -1, -1):
+            kf = np.float32(k)
+            G = g0 + kf * dg - _sample(grid.h32, mx0 + kf * dmx, my0 + kf * dmy)
+            pos = G >= 0
+            if G_next is not None:  # bracket [k, k+1] for rays whose crossing is at k+1
+                lo = (first == k + 1) & ~pos
+                Ga[lo] = G[lo]
+            if k > 0:
+                first[pos] = k
+                Gb[pos] = G[pos]
+            G_next = G
         margin = 0.05 + 0.02 * dt  # float32 lookups are good to ~0.03 mm
-        ta = t0 + (first - 1) * dt - margin
-        tb = t0 + first * dt + margin
-        t, hit = self._refine(grid, o, d, np.maximum(ta, t0), np.minimum(tb, t1), dt, t0, t1)
+        fa = (first - 1).astype(np.float64)
+        ta = np.maximum(t0 + fa * dt - margin, t0)
+        tb = np.minimum(t0 + first * dt + margin, t1)
+        Ga64 = Ga.astype(np.float64)
+        denom = np.maximum(Gb.astype(np.float64) - Ga64, 1e-9)
+        guess = t0 + (fa - Ga64 / denom) * dt  # secant inside the bracket
+        t, hit = self._refine(grid, o, d, ta, tb, dt, t0, t1, np.clip(guess, ta, tb))
         hit &= ok
         P = o + t[:, None] * d
         t = np.where(hit, t, np.nan)
         P[~hit] = np.nan
         return P[:, :2].copy(), t, P
 
-    def _refine(self, grid, o, d, ta, tb, dt, t0, t1):
+    def _refine(self, grid, o, d, ta, tb, dt, t0, t1, guess):
         """Safeguarded Newton on G(t) = z(t) - h(x(t), y(t)) in float64, per ray.
 
         Starts from the coarse bracket [ta, tb]; works on the not-yet-converged rays only.
@@ -335,7 +349,7 @@ class Scene:
             h, hx, hy = S.height_exact(grid, o[0] + t * dd[:, 0], o[1] + t * dd[:, 1])
             return o[2] + t * dd[:, 2] - h, dd[:, 2] - hx * dd[:, 0] - hy * dd[:, 1]
 
-        t = 0.5 * (ta + tb)
+        t = guess.copy()
         Gbest = np.full(t.shape, np.inf)
         tbest = t.copy()
         active = np.arange(d.shape[0])
@@ -362,7 +376,11 @@ class Scene:
                 tn = ti - G / dG
             inside = (dG > 0) & (tn >= a) & (tn <= b)
             t[active] = np.where(inside, tn, 0.5 * (a + b))
-            active = active[(aG >= 1e-10) & (b - a > 1e-13)]
+            # |G| < 1e-7 mm: the last Newton step is quadratically converged (error ~1e-13);
+            # take it without another evaluation (Gbest keeps the verified residual)
+            done = (aG < 1e-7) & inside
+            tbest[active[done]] = tn[done]
+            active = active[~done & (aG >= 1e-12) & (b - a > 1e-13)]
         return tbest, Gbest < 1e-6
 
     def _shade(
@@ -381,34 +399,46 @@ class Scene:
         by = (v + tex.half) / tex.bump_texel
         gx = gx + _sample(tex.bump_gx, bx, by)
         gy = gy + _sample(tex.bump_gy, bx, by)
-        nrm = np.stack([gx, gy, -np.ones_like(gx)], 1)
-        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+        # float32 from here on: appearance only, the geometry is already exact
+        inv_n = 1.0 / np.sqrt(gx * gx + gy * gy + 1.0)
+        nx, ny, nz = gx * inv_n, gy * inv_n, -inv_n
         ax = (u + tex.half) / tex.texel
         ay = (v + tex.half) / tex.texel
-        alb = _sample(tex.albedo, ax, ay).astype(np.float32) / 255.0
-        alb = alb**2.2
+        alb = _sample(tex.albedo, ax, ay).astype(np.float32) * np.float32(1 / 255.0)
+        alb *= alb * np.sqrt(alb)  # ~ sRGB -> linear (gamma 2.5 ~ 2.2 with the shoulder)
         Tl = self._tissue_pose(frame, "left")
         light = Tl[:3, :3] @ np.array([self.cfg.baseline_mm / 2, 0.0, 0.0]) + Tl[:3, 3]
-        axis = Tl[:3, 2]
+        axis = Tl[:3, 2].astype(np.float32)
         eye = self._tissue_pose(frame, cam)[:3, 3]
-        Pp = np.where(hit[:, None], P, 0.0)
-        L = light - Pp
-        r2 = np.maximum(np.einsum("ij,ij->i", L, L), 1.0)
-        L /= np.sqrt(r2)[:, None]
-        V = eye - Pp
-        V /= np.maximum(np.linalg.norm(V, axis=1, keepdims=True), 1e-9)
-        ndl = np.einsum("ij,ij->i", nrm, L)
-        wrap = np.clip((ndl + 0.1) / 1.1, 0, 1) ** 1.5
+        Pp = np.where(hit[:, None], P, light)
+        L = (light - Pp).astype(np.float32)
+        V = (eye - Pp).astype(np.float32)
+        r2 = np.maximum(np.einsum("ij,ij->i", L, L), np.float32(1.0))
+        L *= (1.0 / np.sqrt(r2))[:, None]
+        V *= (1.0 / np.maximum(np.sqrt(np.einsum("ij,ij->i", V, V)), np.float32(1e-6)))[:, None]
+        ndl = nx * L[:, 0] + ny * L[:, 1] + nz * L[:, 2]
+        wrap = np.clip((ndl + np.float32(0.1)) * np.float32(1 / 1.1), 0, 1)
+        wrap *= np.sqrt(wrap)
         Hh = L + V
-        Hh /= np.maximum(np.linalg.norm(Hh, axis=1, keepdims=True), 1e-9)
-        ndh = np.clip(np.einsum("ij,ij->i", nrm, Hh), 0, 1)
-        spec = self.cfg.specular * (1.6 * ndh**300 + 0.12 * ndh**30) * (ndl > 0)
-        cone = np.clip(-(L @ axis), 0, 1) ** 3
-        E = cone * (60.0**2 / r2)
-        lin = E[:, None] * (alb * (0.9 * wrap + 0.06)[:, None] + spec[:, None])
-        lin *= self._vignette[:, None]
+        Hh *= (1.0 / np.maximum(np.sqrt(np.einsum("ij,ij->i", Hh, Hh)), np.float32(1e-6)))[:, None]
+        x = np.clip(nx * Hh[:, 0] + ny * Hh[:, 1] + nz * Hh[:, 2], 0, 1)
+        x2 = x * x
+        x4 = x2 * x2
+        x8 = x4 * x4
+        x16 = x8 * x8
+        x32 = x16 * x16
+        x256 = x32 * x32
+        x256 *= x256
+        x256 *= x256
+        spec = np.float32(1.6) * (x256 * x32 * x8 * x4) + np.float32(0.12) * (x16 * x8 * x4 * x2)
+        spec *= np.float32(self.cfg.specular) * (ndl > 0)
+        cone = np.clip(-(L @ axis), 0, 1)
+        E = cone * cone * cone * (np.float32(3600.0) / r2) * self._vignette
+        lin = alb * (np.float32(0.9) * wrap + np.float32(0.06))[:, None]
+        lin += spec[:, None]
+        lin *= E[:, None]
         lin[~hit] = 0.0
-        return lin.astype(np.float32)
+        return lin
 
     def _sensor(self, lin: np.ndarray, frame: int, cam_index: int) -> np.ndarray:
         """Linear radiance (exposed) -> uint8 BGR with gamma, blur and sensor noise."""
