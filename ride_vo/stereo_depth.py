@@ -24,6 +24,7 @@ class StereoConfig:
     block_size: int = 5
     uniqueness: int = 10
     lr_max_diff_px: float = 1.0
+    lr_check: str = "internal"  # internal: SGBM's own disp12MaxDiff; mirror: a second full pass
     speckle_window: int = 50
     speckle_range: int = 2
     max_disparities: int = 256
@@ -39,7 +40,7 @@ def num_disparities(fx: float, baseline_mm: float, min_depth_mm: float, cap: int
     return int(min(cap, max(16, 16 * int(np.ceil(d / 16.0)))))
 
 
-def _sgbm(n_disp: int, cfg: StereoConfig) -> cv2.StereoSGBM:
+def _sgbm(n_disp: int, cfg: StereoConfig, disp12_max_diff: int = -1) -> cv2.StereoSGBM:
     b = cfg.block_size
     return cv2.StereoSGBM_create(
         minDisparity=0,
@@ -47,7 +48,7 @@ def _sgbm(n_disp: int, cfg: StereoConfig) -> cv2.StereoSGBM:
         blockSize=b,
         P1=8 * b * b,
         P2=32 * b * b,
-        disp12MaxDiff=-1,
+        disp12MaxDiff=disp12_max_diff,
         uniquenessRatio=cfg.uniqueness,
         speckleWindowSize=cfg.speckle_window,
         speckleRange=cfg.speckle_range,
@@ -64,12 +65,21 @@ def sgbm_disparity(
 ) -> np.ndarray:
     """Dense left disparity (px, float32, NaN = unknown) with a left-right consistency check.
 
-    The right disparity comes from SGBM on the mirrored pair; a left pixel keeps its value
-    when the right image's disparity at ``x - d`` agrees within ``lr_max_diff_px``.
+    ``lr_check="mirror"``: the right disparity comes from SGBM on the mirrored pair; a left
+    pixel keeps its value when the right image's disparity at ``x - d`` agrees within
+    ``lr_max_diff_px``. ``"internal"``: OpenCV's own check (``disp12MaxDiff``) inside one
+    pass, about half the time.
     """
     cfg = cfg or StereoConfig()
     L, R = _gray(left), _gray(right)
     n = num_disparities(fx, baseline_mm, cfg.min_depth_mm, cfg.max_disparities)
+    if cfg.lr_check == "internal":
+        m = _sgbm(n, cfg, max(1, int(round(cfg.lr_max_diff_px))))
+        dl = m.compute(L, R).astype(np.float32) / 16.0
+        ok = dl > 0
+        z = disparity_to_depth(np.where(ok, dl, 0.0), fx, baseline_mm)
+        ok &= np.isfinite(z) & (z >= cfg.min_depth_mm) & (z <= cfg.max_depth_mm)
+        return np.where(ok, dl, np.nan).astype(np.float32)
     m = _sgbm(n, cfg)
     dl = m.compute(L, R).astype(np.float32) / 16.0
     dr = np.fliplr(m.compute(np.fliplr(R).copy(), np.fliplr(L).copy())).astype(np.float32) / 16.0

@@ -66,9 +66,10 @@ class TrackerConfig:
     check_min_support: float = 0.8  # PnP's epipolar inliers / MAGSAC++'s
     # depth
     depth: str = "auto"  # auto (dataset depth, else sgbm) | dataset | sgbm | sparse
-    min_depth_mm: float = 15.0
+    min_depth_mm: float = 20.0
     max_depth_mm: float = 300.0
     sgbm_block_size: int = 5
+    sgbm_lr_check: str = "internal"  # internal (one SGBM pass) | mirror (second pass, stricter)
     # keyframes and tracking loss
     kf_inlier_ratio: float = 0.75
     kf_max_rotation_deg: float = 10.0
@@ -85,7 +86,7 @@ class TrackerConfig:
     refine: bool = True
     window_keyframes: int = 5
     ba_iterations: int = 10
-    ba_max_landmarks: int = 600
+    ba_max_landmarks: int = 400
     pixel_sigma: float = 1.0
     # outputs
     record: bool = True
@@ -310,6 +311,7 @@ class Tracker:
             min_depth_mm=cfg.min_depth_mm,
             max_depth_mm=cfg.max_depth_mm,
             block_size=cfg.sgbm_block_size,
+            lr_check=cfg.sgbm_lr_check,
         )
         self.keyframes: list[Keyframe] = []
         self.frames: list[FrameRecord] = []
