@@ -167,9 +167,29 @@ def resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return cv2.resize(img, size, interpolation=cv2.INTER_AREA)
 
 
-def quantize_int8(fp32_path: Path, out_path: Path, calib: list[np.ndarray]) -> Path:
+def output_conv_nodes(model_path: Path) -> list[str]:
+    """Names of the Conv nodes that are not followed by a ReLU: the heads' final 1x1 convs."""
+    import onnx
+
+    g = onnx.load(str(model_path)).graph
+    consumers: dict[str, list[str]] = {}
+    for n in g.node:
+        for i in n.input:
+            consumers.setdefault(i, []).append(n.op_type)
+    return [
+        n.name
+        for n in g.node
+        if n.op_type == "Conv" and "Relu" not in consumers.get(n.output[0], [])
+    ]
+
+
+def quantize_int8(
+    fp32_path: Path, out_path: Path, calib: list[np.ndarray], fp32_heads: bool = True
+) -> Path:
     """Static QDQ quantization (uint8 activations, int8 per-channel weights, MinMax
-    calibration) of an exported RIDE graph. ``calib``: network inputs [1,1,H,W] float32."""
+    calibration) of an exported RIDE graph. ``calib``: network inputs [1,1,H,W] float32.
+    fp32_heads: keep the heads' final 1x1 convs (< 1 % of the MACs) in float, so that the
+    score logits and descriptor fields are not rounded to 8 bits."""
     from onnxruntime.quantization import (
         CalibrationDataReader,
         CalibrationMethod,
@@ -204,6 +224,7 @@ def quantize_int8(fp32_path: Path, out_path: Path, calib: list[np.ndarray]) -> P
         weight_type=QuantType.QInt8,
         per_channel=True,
         calibrate_method=CalibrationMethod.MinMax,
+        nodes_to_exclude=output_conv_nodes(Path(src)) if fp32_heads else [],
     )
     if src != fp32_path:
         Path(src).unlink(missing_ok=True)
@@ -215,6 +236,7 @@ def quantize_int8(fp32_path: Path, out_path: Path, calib: list[np.ndarray]) -> P
             "activations": "uint8",
             "weights": "int8 per-channel",
             "calibration": f"{len(calib)} frames, MinMax",
+            "float_head_outputs": fp32_heads,
         }
         out_path.with_suffix(".json").write_text(json.dumps(meta, indent=2) + "\n")
     return out_path
