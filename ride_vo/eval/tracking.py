@@ -307,7 +307,9 @@ def make_synth_super(
     n_points: int = 20,
     seed: int = 0,
     motion: str = "gentle",
-    breathing_mm: float = 2.5,
+    breathing_mm: float = 4.0,
+    fps: float = 25.0,
+    path_frames: int | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
     """Labelled frames of a rendered deforming tissue scene (:mod:`ride_vo.synth`).
@@ -318,14 +320,20 @@ def make_synth_super(
     at every labelled frame they are re-projected exactly (``Scene.surface_point`` +
     ``Scene.project``) and marked missing when outside the image or occluded (a ray cast
     at the projection hits another material point).
+
+    SuPeR's camera hardly moves while the tissue deforms: the camera path is laid out over
+    ``path_frames`` (default ``10 * n_frames``) of which only the first ``n_frames`` are
+    used, so the camera drifts slowly; ``fps`` (25) sets the breathing clock (period 4 s).
     """
     from ride_vo.synth import Scene, SynthConfig
 
+    path_frames = max(n_frames, path_frames if path_frames is not None else 10 * n_frames)
     cfg = SynthConfig(
-        frames=n_frames,
+        frames=path_frames,
         size=size,
         seed=seed,
         motion=motion,
+        fps=fps,
         deform="breathing",
         breathing_mm=breathing_mm,
     )
