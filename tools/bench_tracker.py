@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import platform
 import sys
 import time
@@ -99,6 +100,7 @@ def run_one(
         "fps": s["fps"],
         "wall_s": wall,
         "ms_per_frame": ms,
+        "load_average": list(os.getloadavg()),
         "non_feature_share": (total - net) / total if total > 0 else None,
         "out": str(out),
     }
@@ -198,6 +200,7 @@ def main(argv: list[str] | None = None) -> int:
             ["python", "tools/bench_tracker.py"] + (argv if argv is not None else sys.argv[1:])
         ),
         "machine": f"{platform.machine()} {platform.processor() or ''} cpus={__import__('os').cpu_count()}",
+        "load_average_at_end": list(os.getloadavg()),
         "rows": rows,
     }
     out.write_text(json.dumps(meta, indent=2))
