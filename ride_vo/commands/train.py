@@ -1,0 +1,130 @@
+"""``ride-vo train``: self-supervised training of RIDE on your own images and videos."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+HELP = "self-supervised training of RIDE (or the SiLK baseline) on images and videos"
+
+log = logging.getLogger(__name__)
+
+
+def _crop_box(text: str):
+    if text in ("auto", "none"):
+        return text
+    try:
+        x0, y0, x1, y1 = (int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError("--crop takes auto, none or X0,Y0,X1,Y1") from None
+    if x1 <= x0 or y1 <= y0:
+        raise argparse.ArgumentTypeError(f"--crop {text}: empty box")
+    return (x0, y0, x1, y1)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", default="ride-t", help="network configuration (default ride-t)")
+    p.add_argument(
+        "--data",
+        nargs="+",
+        required=True,
+        metavar="PATH[:FIRST-LAST]",
+        help="image folders (recursive), images or videos; each is one dataset sampled with "
+        "equal probability; optional inclusive 1-based frame range, e.g. frames:1-100",
+    )
+    p.add_argument("--iterations", type=int, default=100_000, help="total iterations")
+    p.add_argument("--out", default="checkpoints/ride-t", help="checkpoint/log folder")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--crop-size", type=int, default=182, help="training crop px (paper 182)")
+    p.add_argument("--batch", type=int, default=2, help="pairs per iteration (paper 2)")
+    p.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate")
+    p.add_argument("--lambda-o", type=float, default=10.0, help="orientation loss weight")
+    p.add_argument("--rotation", type=float, default=22.5, help="max in-plane rotation, deg")
+    p.add_argument("--block", type=int, default=2048, help="score-matrix rows per block")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--crop",
+        type=_crop_box,
+        default="auto",
+        help="border mask: auto (detect black/circular border), none, or X0,Y0,X1,Y1 px",
+    )
+    p.add_argument("--max-side", type=int, default=480, help="resize longest side (paper 480)")
+    p.add_argument("--video-step", type=int, default=1, help="use every n-th video frame")
+    p.add_argument(
+        "--holdout-every", type=int, default=10, help="hold out every n-th frame for validation"
+    )
+    p.add_argument("--val-every", type=int, default=500, help="validate every n iterations")
+    p.add_argument("--val-pairs", type=int, default=8, help="validation pairs of each kind")
+    p.add_argument("--checkpoint-every", type=int, default=500, help="save every n iterations")
+    p.add_argument("--checkpoint-minutes", type=float, default=5.0, help="and every n minutes")
+    p.add_argument("--log-every", type=int, default=10, help="CSV row every n iterations")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
+    p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if any)")
+    p.add_argument("--no-amp", action="store_true", help="no mixed precision on CUDA")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def main(args: argparse.Namespace) -> int:
+    from ride_vo.errors import InputError
+
+    try:
+        import torch  # noqa: F401
+
+        from ride_vo.ride.network import get_config
+    except ImportError as exc:
+        from ride_vo.errors import NotAvailableError
+
+        raise NotAvailableError(f"train: needs torch and e2cnn ({exc})") from None
+    try:
+        cfg = get_config(args.config)
+    except ValueError as exc:
+        raise InputError(f"train: --config: {exc}") from None
+    if args.crop_size <= 2 * cfg.border + 2:
+        raise InputError(f"train: --crop-size {args.crop_size} is not above 2 x {cfg.border} px")
+    out = Path(args.out)
+    if args.resume and not (out / "last.pt").exists():
+        raise InputError(f"train: --resume: {out / 'last.pt'} does not exist")
+    if not args.resume and (out / "last.pt").exists():
+        raise InputError(f"train: {out / 'last.pt'} exists; pass --resume or another --out")
+
+    from ride_vo.ride.train.data import Preprocess, load_source, parse_source, split_holdout
+    from ride_vo.ride.train.trainer import TrainConfig, Trainer
+
+    pre = Preprocess(crop=args.crop, max_side=args.max_side)
+    train_src, val_src, described = [], [], []
+    for spec in args.data:
+        src = load_source(parse_source(spec), pre, video_step=args.video_step)
+        tr, va = split_holdout(src, args.holdout_every)
+        train_src.append(tr)
+        val_src.append(va)
+        described.append(f"{spec}: {len(tr)} train + {len(va)} validation frames, box {src.box}")
+        log.info("data %s", described[-1])
+    tc = TrainConfig(
+        model=cfg.name,
+        iterations=args.iterations,
+        crop=args.crop_size,
+        batch=args.batch,
+        lr=args.lr,
+        lambda_o=args.lambda_o,
+        block=args.block,
+        seed=args.seed,
+        rotation_deg=args.rotation,
+        val_every=args.val_every,
+        val_pairs=args.val_pairs,
+        checkpoint_every=args.checkpoint_every,
+        checkpoint_minutes=args.checkpoint_minutes,
+        log_every=args.log_every,
+        amp=not args.no_amp,
+        threads=args.threads,
+        progress=not args.no_progress,
+    )
+    trainer = Trainer(tc, train_src, val_src, out, device=args.device, data_description=described)
+    if args.resume:
+        trainer.load(out / "last.pt")
+        log.info("resumed at iteration %d", trainer.iteration)
+    trainer.fit()
+    if trainer.rank == 0:
+        path = trainer.save("last.pt")
+        print(f"done: {trainer.iteration} iterations, {trainer.elapsed / 3600:.2f} h; {path}")
+    return 0

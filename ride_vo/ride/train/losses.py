@@ -1,0 +1,184 @@
+"""RIDE's training losses (paper, Method: L = lambda_O L_O + L_D + L_K).
+
+Shapes: ``desc_raw`` [C_D, G, N] for one image (N = H' * W' map pixels, row-major), the
+correspondences ``ia``, ``ib`` [M] flat map indices, ``rot`` [M] the ground-truth C_G shift
+of B relative to A at each correspondence (e2cnn: B's fields are A's rolled by +rot).
+
+* ``orientation_loss``: histogram alignment on the UNaligned first field:
+  ``V_A' = softmax(V_A)``, ``V_B' = roll(softmax(V_B), -rot)`` and
+  ``L_O = -1/(M G) sum V_A' log V_B'`` (RELF's released code compares already aligned
+  tensors, which makes the target wrong; here the histograms are the raw field 0).
+* ``description_loss``: ``-log P(i_A, i_B)`` averaged over the correspondences, with
+  ``P = softmax_rows(S) * softmax_cols(S)``, ``S = D_A D_B^T / T`` on L2-normalised
+  descriptors and T = 1/20. S is never held whole: it is built in row blocks, and each
+  block is recomputed in backward (``torch.utils.checkpoint``), so memory is
+  O(block * N) instead of O(N^2). The same pass gives the mutual nearest neighbours.
+* ``keypoint_loss``: BCE of the score logits against the cycle-consistency labels (a
+  correspondence is positive when A's and B's mutual nearest neighbours are each other and
+  equal the ground truth), over the pixels that have a correspondence, A's and B's terms
+  summed.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch.utils.checkpoint import checkpoint
+
+
+def roll_group(x: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+    """``out[..., g, m] = x[..., (g + shift[m]) % G, m]`` = torch.roll(x, -shift) per column.
+
+    ``x`` [..., G, M], ``shift`` [M] integer.
+    """
+    G = x.shape[-2]
+    g = torch.arange(G, device=x.device).view(G, 1)
+    idx = (g + shift.view(1, -1)) % G
+    return torch.gather(x, -2, idx.expand(x.shape))
+
+
+def orientation_loss(
+    hist_a: torch.Tensor,
+    hist_b: torch.Tensor,
+    ia: torch.Tensor,
+    ib: torch.Tensor,
+    rot: torch.Tensor,
+) -> torch.Tensor:
+    """Histogram alignment loss. ``hist_*`` [G, N] raw logits of field 0 (unaligned)."""
+    G = hist_a.shape[0]
+    va = torch.softmax(hist_a[:, ia].float(), dim=0)
+    log_vb = torch.log_softmax(hist_b[:, ib].float(), dim=0)
+    log_vb = roll_group(log_vb, rot)  # roll(softmax(V_B), -rot): back into A's frame
+    return -(va * log_vb).sum() / (max(ia.numel(), 1) * G)
+
+
+def aligned_descriptors(desc_raw: torch.Tensor, orient: torch.Tensor) -> torch.Tensor:
+    """[C_D, G, N] raw fields, [N] orientation -> [N, C_D*G] aligned, L2-normalised."""
+    C, G, N = desc_raw.shape
+    d = roll_group(desc_raw, orient)  # every field rolled by -orient
+    return F.normalize(d.reshape(C * G, N).t().float(), dim=1)
+
+
+def _block_stats(da: torch.Tensor, db: torch.Tensor, inv_temp: float):
+    """One row block: (row_lse [blk], col_lse [N_B], row argmax [blk], col max, col argmax)."""
+    s = (da @ db.t()) * inv_temp  # [blk, N_B]
+    with torch.no_grad():
+        vmax, imax = s.max(dim=0)
+        amax = s.argmax(dim=1)
+    return torch.logsumexp(s, dim=1), torch.logsumexp(s, dim=0), amax, vmax, imax
+
+
+def dual_softmax_stats(
+    da: torch.Tensor,
+    db: torch.Tensor,
+    inv_temp: float = 20.0,
+    block: int = 2048,
+    use_checkpoint: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Row and column log-sum-exp of S = da db^T * inv_temp, and mutual nearest neighbours.
+
+    ``da`` [N_A, D], ``db`` [N_B, D] (normalised). Returns (row_lse [N_A], col_lse [N_B],
+    nn_ab [N_A] best B for each A, nn_ba [N_B] best A for each B); only the LSEs carry
+    gradients. Row blocks of ``block`` rows bound the memory; with ``use_checkpoint`` each
+    block's S is recomputed in backward instead of being kept.
+    """
+    row_parts, col_parts, nn_ab = [], [], []
+    best_v = torch.full((db.shape[0],), -float("inf"), device=db.device)
+    nn_ba = torch.zeros(db.shape[0], dtype=torch.long, device=db.device)
+    grad = torch.is_grad_enabled() and (da.requires_grad or db.requires_grad)
+    for i in range(0, da.shape[0], block):
+        blk = da[i : i + block]
+        if use_checkpoint and grad:
+            r, c, am, vmax, imax = checkpoint(_block_stats, blk, db, inv_temp, use_reentrant=False)
+        else:
+            r, c, am, vmax, imax = _block_stats(blk, db, inv_temp)
+        row_parts.append(r)
+        col_parts.append(c)
+        nn_ab.append(am)
+        better = vmax > best_v
+        best_v = torch.where(better, vmax, best_v)
+        nn_ba = torch.where(better, imax + i, nn_ba)
+    row_lse = torch.cat(row_parts)
+    col_lse = torch.logsumexp(torch.stack(col_parts), dim=0)
+    return row_lse, col_lse, torch.cat(nn_ab), nn_ba
+
+
+def description_loss(
+    da: torch.Tensor,
+    db: torch.Tensor,
+    ia: torch.Tensor,
+    ib: torch.Tensor,
+    inv_temp: float = 20.0,
+    block: int = 2048,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """NLL of the dual-softmax at the correspondences; also returns (nn_ab, nn_ba).
+
+    -log P(i, j) = row_lse(i) + col_lse(j) - 2 S(i, j).
+    """
+    row_lse, col_lse, nn_ab, nn_ba = dual_softmax_stats(da, db, inv_temp, block)
+    s_pos = (da[ia] * db[ib]).sum(1) * inv_temp
+    nll = row_lse[ia] + col_lse[ib] - 2 * s_pos
+    return nll.mean() if ia.numel() else da.sum() * 0.0, nn_ab, nn_ba
+
+
+def cycle_labels(
+    ia: torch.Tensor, ib: torch.Tensor, nn_ab: torch.Tensor, nn_ba: torch.Tensor
+) -> torch.Tensor:
+    """[M] float: 1 where MNN(i_A) = i_B and MNN(i_B) = i_A (the round trip is right)."""
+    return ((nn_ab[ia] == ib) & (nn_ba[ib] == ia)).float()
+
+
+def keypoint_loss(
+    logit_a: torch.Tensor,
+    logit_b: torch.Tensor,
+    ia: torch.Tensor,
+    ib: torch.Tensor,
+    labels: torch.Tensor,
+) -> torch.Tensor:
+    """BCE over pixels with a correspondence, A's term + B's term. ``logit_*`` [N]."""
+    if ia.numel() == 0:
+        return logit_a.sum() * 0.0
+    la = F.binary_cross_entropy_with_logits(logit_a[ia].float(), labels)
+    lb = F.binary_cross_entropy_with_logits(logit_b[ib].float(), labels)
+    return la + lb
+
+
+def pair_losses(
+    logits_a: torch.Tensor,
+    logits_b: torch.Tensor,
+    raw_a: torch.Tensor,
+    raw_b: torch.Tensor,
+    ia: torch.Tensor,
+    ib: torch.Tensor,
+    rot: torch.Tensor,
+    inv_temp: float = 20.0,
+    block: int = 2048,
+) -> dict[str, torch.Tensor]:
+    """All three losses for one pair.
+
+    ``logits_*`` [N] keypoint logits, ``raw_*`` [C_D, G, N] unaligned descriptor fields.
+    Descriptor alignment: A by its own estimated orientation (argmax of V_A, as at
+    inference); B at each correspondence by A's orientation there plus the ground-truth
+    shift, elsewhere by its own estimate. For G = 1 (SiLK) nothing is rolled and L_O = 0.
+    Returns {"orientation", "description", "keypoint", "positives" (fraction)}.
+    """
+    G = raw_a.shape[1]
+    with torch.no_grad():
+        oa = raw_a[0].argmax(0)
+        ob = raw_b[0].argmax(0).clone()
+        ob[ib] = (oa[ia] + rot) % G
+    da = aligned_descriptors(raw_a, oa)
+    db = aligned_descriptors(raw_b, ob)
+    l_d, nn_ab, nn_ba = description_loss(da, db, ia, ib, inv_temp, block)
+    labels = cycle_labels(ia, ib, nn_ab, nn_ba)
+    l_k = keypoint_loss(logits_a, logits_b, ia, ib, labels)
+    if G > 1:
+        l_o = orientation_loss(raw_a[0], raw_b[0], ia, ib, rot)
+    else:
+        l_o = logits_a.sum() * 0.0
+    return {
+        "orientation": l_o,
+        "description": l_d,
+        "keypoint": l_k,
+        "positives": labels.mean() if labels.numel() else labels.sum(),
+    }

@@ -1,0 +1,519 @@
+"""The training loop: sampling, losses, Adam, checkpoints, validation, logs, DDP.
+
+Determinism and exact resume: the pairs of iteration ``i`` on rank ``r`` come from
+``numpy.random.default_rng([seed, r, i])``, so resuming at iteration ``i`` draws exactly
+the pairs an uninterrupted run would; the checkpoint holds the model (saved in eval mode,
+as e2cnn needs), Adam's state, the AMP scaler, torch's RNG state, the iteration, the best
+validation score and the elapsed wall time.
+
+Files in ``out``: ``last.pt`` (every ``checkpoint_every`` iterations or
+``checkpoint_minutes`` minutes, written atomically), ``best.pt`` (best validation
+rotation-MMA@3, ties broken by the lower validation loss), ``train.csv`` (mean loss terms
+per ``log_every`` iterations), ``val.csv`` and ``config.json``.
+
+DDP: under ``torchrun`` (``WORLD_SIZE`` > 1) every rank draws its own pairs and gradients
+are averaged (NCCL on CUDA, gloo on CPU); rank 0 validates, logs and saves.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ride_vo.ride.network import build_model, get_config
+from ride_vo.ride.train import losses
+from ride_vo.ride.train.data import ImageSource
+from ride_vo.ride.train.pairs import (
+    HomographyParams,
+    Pair,
+    PhotometricParams,
+    make_pair,
+    view_matrix,
+)
+
+log = logging.getLogger(__name__)
+
+TRAIN_FIELDS = [
+    "iteration", "elapsed_s", "s_per_it", "loss", "orientation", "description", "keypoint",
+    "positives", "correspondences",
+]  # fmt: skip
+VAL_FIELDS = [
+    "iteration", "elapsed_s", "loss", "orientation", "description", "keypoint", "positives",
+    "mma3_rot", "mma5_rot", "matches_rot", "best",
+]  # fmt: skip
+
+
+@dataclass
+class TrainConfig:
+    model: str = "ride-t"
+    iterations: int = 100_000
+    crop: int = 182
+    batch: int = 2
+    lr: float = 1e-4
+    betas: tuple[float, float] = (0.9, 0.999)
+    lambda_o: float = 10.0
+    inv_temp: float = 20.0
+    block: int = 2048
+    seed: int = 0
+    rotation_deg: float = 22.5
+    val_every: int = 500
+    val_pairs: int = 8
+    val_topk: int = 500
+    checkpoint_every: int = 500
+    checkpoint_minutes: float = 5.0
+    log_every: int = 10
+    amp: bool = True  # CUDA only
+    threads: int = 0  # torch threads on CPU (0: leave torch's default)
+    progress: bool = True
+
+
+@dataclass
+class Batch:
+    images: torch.Tensor  # [2B, 1, S, S]: the A views then the B views
+    ia: list[torch.Tensor] = field(default_factory=list)
+    ib: list[torch.Tensor] = field(default_factory=list)
+    rot: list[torch.Tensor] = field(default_factory=list)
+    h_ab: list[np.ndarray] = field(default_factory=list)
+
+
+def collate(pairs: list[Pair], device: torch.device | str = "cpu") -> Batch:
+    imgs = [p.img_a for p in pairs] + [p.img_b for p in pairs]
+    x = torch.from_numpy(np.stack(imgs)[:, None]).to(device)
+    b = Batch(x)
+    for p in pairs:
+        b.ia.append(torch.from_numpy(p.ia).to(device))
+        b.ib.append(torch.from_numpy(p.ib).to(device))
+        b.rot.append(torch.from_numpy(p.rot).to(device))
+        b.h_ab.append(p.h_ab)
+    return b
+
+
+class PairSampler:
+    """Pairs for iteration ``i``: pick a source uniformly, then a frame uniformly."""
+
+    def __init__(
+        self,
+        sources: list[ImageSource],
+        crop: int,
+        border: int,
+        group_order: int,
+        seed: int = 0,
+        rank: int = 0,
+        hparams: HomographyParams | None = None,
+        pparams: PhotometricParams | None = PhotometricParams(),  # noqa: B008 (frozen)
+    ) -> None:
+        self.sources = [s for s in sources if len(s)]
+        if not self.sources:
+            raise ValueError("no training frames")
+        self.crop, self.border, self.group_order = crop, border, group_order
+        self.seed, self.rank = seed, rank
+        self.hparams, self.pparams = hparams or HomographyParams(), pparams
+
+    def pairs(self, iteration: int, batch: int) -> list[Pair]:
+        rng = np.random.default_rng([self.seed, self.rank, iteration])
+        out = []
+        for _ in range(batch):
+            src = self.sources[int(rng.integers(len(self.sources)))]
+            img = src.frames[int(rng.integers(len(src)))]
+            out.append(
+                make_pair(
+                    img, rng, self.crop, self.border, self.group_order, self.hparams, self.pparams
+                )
+            )
+        return out
+
+
+def rotated_pairs(
+    sources: list[ImageSource], n: int, crop: int, border: int, group_order: int, seed: int
+) -> list[Pair]:
+    """Validation pairs rotated by U(0, 360) degrees about the crop centre (scale 1)."""
+    rng = np.random.default_rng([seed, 7919])
+    sources = [s for s in sources if len(s)]
+    out = []
+    for _ in range(n):
+        src = sources[int(rng.integers(len(sources)))]
+        img = src.frames[int(rng.integers(len(src)))]
+        h, w = img.shape
+        r = crop / math.sqrt(2) + 1
+        cx = rng.uniform(r, w - 1 - r) if w - 1 > 2 * r else (w - 1) / 2
+        cy = rng.uniform(r, h - 1 - r) if h - 1 > 2 * r else (h - 1) / 2
+        theta = rng.uniform(0, 2 * math.pi)
+        views = (view_matrix(crop, (cx, cy)), view_matrix(crop, (cx, cy), rotation=theta))
+        out.append(
+            make_pair(img, rng, crop, border, group_order, pparams=PhotometricParams(), views=views)
+        )
+    return out
+
+
+def validation_pairs(
+    sources: list[ImageSource], n: int, crop: int, border: int, group_order: int, seed: int
+) -> list[Pair]:
+    sampler = PairSampler(sources, crop, border, group_order, seed=seed + 1_000_003, rank=0)
+    return [sampler.pairs(i, 1)[0] for i in range(n)]
+
+
+# ---- model helpers --------------------------------------------------------------------
+
+
+def _unwrap(model: torch.nn.Module) -> torch.nn.Module:
+    return model.module if hasattr(model, "module") else model
+
+
+def eval_state_dict(model: torch.nn.Module) -> dict:
+    """state_dict taken in eval mode (e2cnn's R2Conv differs between modes)."""
+    m = _unwrap(model)
+    was = m.training
+    m.eval()
+    sd = {k: v.detach().cpu().clone() for k, v in m.state_dict().items()}
+    m.train(was)
+    return sd
+
+
+def load_eval_state_dict(model: torch.nn.Module, sd: dict) -> None:
+    m = _unwrap(model)
+    was = m.training
+    m.eval()
+    m.load_state_dict(sd)
+    m.train(was)
+
+
+def split_outputs(logits: torch.Tensor, raw: torch.Tensor, batch: int):
+    """[2B,1,H,W], [2B,C,G,H,W] -> per pair ((logit_a [N], raw_a [C,G,N]), (.. b ..))."""
+    out = []
+    for i in range(batch):
+        la, lb = logits[i, 0].flatten(), logits[batch + i, 0].flatten()
+        ra, rb = raw[i].flatten(2), raw[batch + i].flatten(2)
+        out.append((la, ra, lb, rb))
+    return out
+
+
+def batch_losses(model, batch: Batch, tc: TrainConfig, autocast) -> dict[str, torch.Tensor]:
+    """Mean over the batch's pairs of each loss term, and the weighted total."""
+    with autocast():
+        logits, raw = model(batch.images)
+    nb = len(batch.ia)
+    terms: dict[str, list[torch.Tensor]] = {}
+    with torch.autocast(device_type=batch.images.device.type, enabled=False):
+        for (la, ra, lb, rb), ia, ib, rot in zip(
+            split_outputs(logits.float(), raw.float(), nb), batch.ia, batch.ib, batch.rot
+        ):
+            t = losses.pair_losses(la, lb, ra, rb, ia, ib, rot, tc.inv_temp, tc.block)
+            for k, v in t.items():
+                terms.setdefault(k, []).append(v)
+    out = {k: torch.stack(v).mean() for k, v in terms.items()}
+    out["loss"] = tc.lambda_o * out["orientation"] + out["description"] + out["keypoint"]
+    out["correspondences"] = torch.tensor(float(sum(len(i) for i in batch.ia)) / nb)
+    return out
+
+
+@torch.no_grad()
+def rotation_mma(model, pairs: list[Pair], border: int, topk: int, device) -> dict[str, float]:
+    """MMA at 3 and 5 px of top-k keypoints matched by MNN (cosine) on rotated pairs.
+
+    A match (a, b) is correct when the true homography maps a within eps px of b; a pair
+    with no match scores 0; the mean over pairs is returned with the mean match count.
+    """
+    from ride_vo.ride.network import dense_outputs
+
+    m3, m5, nm = [], [], []
+    for p in pairs:
+        x = torch.from_numpy(np.stack([p.img_a, p.img_b])[:, None]).to(device)
+        score, _, desc = dense_outputs(model, x)
+        n = score.shape[-1]
+        kps, ds = [], []
+        for j in range(2):
+            s = score[j, 0].flatten()
+            k = min(topk, s.numel())
+            idx = torch.topk(s, k).indices
+            kps.append(torch.stack([idx % n, idx // n], 1).cpu().numpy().astype(float) + border)
+            ds.append(desc[j].flatten(1)[:, idx].t())
+        sim = ds[0] @ ds[1].t()
+        ab = sim.argmax(1)
+        ba = sim.argmax(0)
+        mutual = ba[ab] == torch.arange(len(ab), device=sim.device)
+        ia = torch.nonzero(mutual).flatten().cpu().numpy()
+        ib = ab[mutual].cpu().numpy()
+        if len(ia) == 0:
+            m3.append(0.0)
+            m5.append(0.0)
+            nm.append(0)
+            continue
+        pa = np.c_[kps[0][ia], np.ones(len(ia))] @ p.h_ab.T
+        err = np.linalg.norm(pa[:, :2] / pa[:, 2:3] - kps[1][ib], axis=1)
+        m3.append(float((err <= 3).mean()))
+        m5.append(float((err <= 5).mean()))
+        nm.append(len(ia))
+    return {
+        "mma3_rot": float(np.mean(m3)),
+        "mma5_rot": float(np.mean(m5)),
+        "matches_rot": float(np.mean(nm)),
+    }
+
+
+# ---- CSV ---------------------------------------------------------------------------------
+
+
+def _csv_truncate(path: Path, after_iteration: int) -> None:
+    """Drop rows logged after the checkpoint being resumed (they will be redone)."""
+    if not path.exists():
+        return
+    with path.open() as f:
+        rows = list(csv.DictReader(f))
+        fields = rows and list(rows[0].keys())
+    if not rows:
+        return
+    keep = [r for r in rows if int(float(r["iteration"])) <= after_iteration]
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        w.writerows(keep)
+
+
+def _csv_append(path: Path, fields: list[str], row: dict) -> None:
+    new = not path.exists()
+    with path.open("a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        if new:
+            w.writeheader()
+        w.writerow({k: row.get(k, "") for k in fields})
+
+
+# ---- the trainer -----------------------------------------------------------------------
+
+
+class Trainer:
+    def __init__(
+        self,
+        tc: TrainConfig,
+        train_sources: list[ImageSource],
+        val_sources: list[ImageSource],
+        out: str | Path,
+        device: str | None = None,
+        data_description: list[str] | None = None,
+    ) -> None:
+        self.tc = tc
+        self.out = Path(out)
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        if device is None:
+            device = f"cuda:{local}" if torch.cuda.is_available() else "cpu"
+        self.device = torch.device(device)
+        if self.device.type == "cpu" and tc.threads > 0:
+            torch.set_num_threads(tc.threads)
+        if self.world > 1 and not torch.distributed.is_initialized():
+            backend = "nccl" if self.device.type == "cuda" else "gloo"
+            if self.device.type == "cuda":
+                torch.cuda.set_device(self.device)
+            torch.distributed.init_process_group(backend)
+        self.cfg = get_config(tc.model)
+        torch.manual_seed(tc.seed)
+        self.model = build_model(self.cfg).to(self.device).train()
+        self.net = self.model
+        if self.world > 1:
+            self.net = torch.nn.parallel.DistributedDataParallel(
+                self.model, device_ids=[self.device.index] if self.device.type == "cuda" else None
+            )
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=tc.lr, betas=tuple(tc.betas))
+        self.use_amp = tc.amp and self.device.type == "cuda"
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp)
+        G = self.cfg.group_order if self.cfg.equivariant else 1
+        self.border = self.cfg.border
+        hp = HomographyParams(rotation=math.radians(tc.rotation_deg))
+        self.sampler = PairSampler(
+            train_sources, tc.crop, self.border, G, tc.seed, self.rank, hparams=hp
+        )
+        self.val_h: list[Pair] = []
+        self.val_r: list[Pair] = []
+        vs = [s for s in val_sources if len(s)]
+        if vs and tc.val_pairs > 0 and self.rank == 0:
+            self.val_h = validation_pairs(vs, tc.val_pairs, tc.crop, self.border, G, tc.seed)
+            self.val_r = rotated_pairs(vs, tc.val_pairs, tc.crop, self.border, G, tc.seed)
+        self.iteration = 0
+        self.best: tuple[float, float] | None = None  # (mma3, -loss), larger is better
+        self.elapsed = 0.0
+        self.data_description = data_description or []
+
+    # -- autocast
+    def _autocast(self):
+        if self.use_amp:
+            return torch.autocast(device_type="cuda", dtype=torch.float16)
+        return torch.autocast(device_type=self.device.type, enabled=False)
+
+    # -- checkpoints
+    def state(self) -> dict:
+        return {
+            "config": self.cfg.to_dict(),
+            "model": eval_state_dict(self.model),
+            "optimizer": self.opt.state_dict(),
+            "scaler": self.scaler.state_dict(),
+            "iteration": self.iteration,
+            "best": self.best,
+            "elapsed_s": self.elapsed,
+            "torch_rng": torch.get_rng_state(),
+            "train_config": asdict(self.tc),
+            "data": self.data_description,
+        }
+
+    def save(self, name: str = "last.pt") -> Path:
+        self.out.mkdir(parents=True, exist_ok=True)
+        path = self.out / name
+        tmp = path.with_suffix(".tmp")
+        torch.save(self.state(), tmp)
+        os.replace(tmp, path)
+        return path
+
+    def load(self, path: str | Path) -> None:
+        ck = torch.load(path, map_location=self.device, weights_only=False)
+        if get_config(ck["config"]) != self.cfg:
+            raise ValueError(
+                f"checkpoint {path}: configuration {ck['config']['name']} != {self.cfg.name}"
+            )
+        load_eval_state_dict(self.model, ck["model"])
+        self.opt.load_state_dict(ck["optimizer"])
+        if ck.get("scaler"):
+            self.scaler.load_state_dict(ck["scaler"])
+        self.iteration = int(ck["iteration"])
+        self.best = tuple(ck["best"]) if ck.get("best") is not None else None
+        self.elapsed = float(ck.get("elapsed_s", 0.0))
+        if ck.get("torch_rng") is not None:
+            torch.set_rng_state(ck["torch_rng"].cpu())
+        if self.rank == 0:
+            _csv_truncate(self.out / "train.csv", self.iteration)
+            _csv_truncate(self.out / "val.csv", self.iteration)
+
+    # -- one step
+    def step(self) -> dict[str, float]:
+        """One optimisation step on iteration ``self.iteration``'s pairs."""
+        pairs = self.sampler.pairs(self.iteration, self.tc.batch)
+        batch = collate(pairs, self.device)
+        terms = batch_losses(self.net, batch, self.tc, self._autocast)
+        self.opt.zero_grad(set_to_none=True)
+        self.scaler.scale(terms["loss"]).backward()
+        self.scaler.step(self.opt)
+        self.scaler.update()
+        self.iteration += 1
+        return {k: float(v.detach()) for k, v in terms.items()}
+
+    @torch.no_grad()
+    def validate(self) -> dict[str, float]:
+        m = self.model
+        m.eval()
+        res: dict[str, float] = {}
+        try:
+            if self.val_h:
+                acc: dict[str, list[float]] = {}
+                for p in self.val_h:
+                    t = batch_losses(m, collate([p], self.device), self.tc, self._autocast)
+                    for k, v in t.items():
+                        acc.setdefault(k, []).append(float(v))
+                res = {k: float(np.mean(v)) for k, v in acc.items()}
+            if self.val_r:
+                res.update(rotation_mma(m, self.val_r, self.border, self.tc.val_topk, self.device))
+        finally:
+            m.train()
+        return res
+
+    # -- the loop
+    def fit(self, iterations: int | None = None) -> None:
+        tc = self.tc
+        total = iterations if iterations is not None else tc.iterations
+        main = self.rank == 0
+        if main:
+            self.out.mkdir(parents=True, exist_ok=True)
+            (self.out / "config.json").write_text(
+                json.dumps(
+                    {
+                        "train": asdict(tc),
+                        "network": self.cfg.to_dict(),
+                        "data": self.data_description,
+                    },
+                    indent=2,
+                )  # fmt: skip
+            )
+        bar = None
+        if main and tc.progress:
+            from tqdm import tqdm
+
+            tty = sys.stderr.isatty()
+            bar = tqdm(
+                total=total, initial=self.iteration, dynamic_ncols=tty,
+                mininterval=1.0 if tty else 60.0, desc=f"train {self.cfg.name}",
+            )  # fmt: skip
+        acc: dict[str, list[float]] = {}
+        last_ck = time.monotonic()
+        t_log = time.monotonic()
+        n_log = 0
+        while self.iteration < total:
+            t0 = time.monotonic()
+            terms = self.step()
+            self.elapsed += time.monotonic() - t0
+            for k, v in terms.items():
+                acc.setdefault(k, []).append(v)
+            n_log += 1
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(
+                    L=f"{terms['loss']:.3f}", O=f"{terms['orientation']:.3f}",
+                    D=f"{terms['description']:.3f}", K=f"{terms['keypoint']:.3f}",
+                    refresh=False,
+                )  # fmt: skip
+            if not main:
+                continue
+            it = self.iteration
+            if it % tc.log_every == 0 or it == total:
+                now = time.monotonic()
+                row = {k: f"{np.mean(v):.5f}" for k, v in acc.items()}
+                row.update(iteration=it, elapsed_s=f"{self.elapsed:.1f}",
+                           s_per_it=f"{(now - t_log) / max(n_log, 1):.3f}")  # fmt: skip
+                _csv_append(self.out / "train.csv", TRAIN_FIELDS, row)
+                acc, t_log, n_log = {}, now, 0
+            if tc.val_every and (it % tc.val_every == 0 or it == total):
+                t0 = time.monotonic()
+                v = self.validate()
+                score = (v.get("mma3_rot", 0.0), -v.get("loss", 0.0))
+                is_best = self.best is None or score > tuple(self.best)
+                if is_best:
+                    self.best = score
+                self.elapsed += time.monotonic() - t0
+                row = {k: f"{x:.5f}" for k, x in v.items()}
+                row.update(iteration=it, elapsed_s=f"{self.elapsed:.1f}", best=int(is_best))
+                _csv_append(self.out / "val.csv", VAL_FIELDS, row)
+                msg = " ".join(f"{k}={x:.4f}" for k, x in v.items())
+                (bar.write if bar else print)(f"val @{it}: {msg}{' (best)' if is_best else ''}")
+                if is_best:
+                    self.save("best.pt")
+                self.save("last.pt")
+                last_ck = time.monotonic()
+                try:
+                    from ride_vo.ride.train.plots import plot_curves
+
+                    plot_curves(self.out)
+                except Exception as exc:  # plotting must never stop training
+                    log.warning("plot failed: %s", exc)
+            elif (
+                it % tc.checkpoint_every == 0
+                or it == total
+                or (time.monotonic() - last_ck > 60 * tc.checkpoint_minutes)
+            ):
+                self.save("last.pt")
+                last_ck = time.monotonic()
+        if bar is not None:
+            bar.close()
+
+
+def fixed_batch_losses(model, batch: Batch, tc: TrainConfig) -> dict[str, float]:
+    """Loss terms of ``model`` on ``batch`` (train mode, no update); used by the tests."""
+    with torch.no_grad():
+        t = batch_losses(model, batch, tc, lambda: torch.autocast("cpu", enabled=False))
+    return {k: float(v) for k, v in t.items()}

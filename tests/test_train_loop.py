@@ -1,0 +1,146 @@
+"""Training loop: losses go down on a fixed batch, exact resume, CLI, DDP with gloo."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("e2cnn")
+
+from ride_vo.ride.network import build_model  # noqa: E402
+from ride_vo.ride.train.data import ImageSource  # noqa: E402
+from ride_vo.ride.train.trainer import (  # noqa: E402
+    PairSampler,
+    TrainConfig,
+    Trainer,
+    batch_losses,
+    collate,
+)
+
+CROP = 60
+
+
+def texture(seed: int, size: int = 160) -> np.ndarray:
+    """A smooth random texture with blobs (uint8), so that pairs are matchable."""
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.random((size, size)).astype(np.float32), (0, 0), 2.0)
+    for _ in range(40):
+        c = tuple(int(v) for v in rng.integers(0, size, 2))
+        cv2.circle(img, c, int(rng.integers(2, 8)), float(rng.random()), -1)
+    img = cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX)
+    return img.astype(np.uint8)
+
+
+def sources() -> list[ImageSource]:
+    return [ImageSource("tex", [texture(s) for s in range(3)], ["a", "b", "c"])]
+
+
+def tiny_config(**kw) -> TrainConfig:
+    base = dict(model="ride-tiny", crop=CROP, batch=1, val_pairs=0, progress=False, block=128)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_a_few_iterations_reduce_every_loss_on_a_fixed_batch():
+    torch.manual_seed(0)
+    model = build_model("ride-tiny").train()
+    tc = tiny_config()
+    sampler = PairSampler(sources(), CROP, model.config.border, 8, seed=3)
+    batch = collate(sampler.pairs(0, 2))
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    no_amp = lambda: torch.autocast("cpu", enabled=False)  # noqa: E731
+    first = None
+    for _ in range(25):
+        t = batch_losses(model, batch, tc, no_amp)
+        if first is None:
+            first = {k: float(v) for k, v in t.items()}
+        opt.zero_grad()
+        t["loss"].backward()
+        opt.step()
+    last = {k: float(v) for k, v in batch_losses(model, batch, tc, no_amp).items()}
+    for k in ("orientation", "description", "keypoint", "loss"):
+        assert last[k] < first[k], (k, first[k], last[k])
+
+
+def test_resume_gives_the_same_next_loss(tmp_path: Path):
+    src = sources()
+    a = Trainer(tiny_config(), src, [], tmp_path / "a")
+    for _ in range(3):
+        a.step()
+    a.save("last.pt")
+    expected = [a.step() for _ in range(2)]
+    b = Trainer(tiny_config(seed=0), src, [], tmp_path / "b")
+    b.load(tmp_path / "a" / "last.pt")
+    assert b.iteration == 3
+    got = [b.step() for _ in range(2)]
+    for e, g in zip(expected, got):
+        for k in ("loss", "orientation", "description", "keypoint"):
+            assert g[k] == pytest.approx(e[k], rel=1e-6, abs=1e-7), k
+
+
+def test_fit_writes_logs_validation_and_checkpoints(tmp_path: Path):
+    src = sources()
+    tc = tiny_config(val_every=2, val_pairs=2, log_every=1, val_topk=50)
+    t = Trainer(tc, src, src, tmp_path)
+    t.fit(4)
+    for name in ("last.pt", "best.pt", "train.csv", "val.csv", "config.json", "curves.png"):
+        assert (tmp_path / name).exists(), name
+    rows = (tmp_path / "val.csv").read_text().splitlines()
+    assert len(rows) == 3 and "mma3_rot" in rows[0]
+    ck = torch.load(tmp_path / "last.pt", weights_only=False)
+    assert ck["iteration"] == 4 and ck["config"]["name"] == "ride-tiny"
+    # a checkpoint loads into a fresh eval-mode model with the same outputs
+    m = build_model(ck["config"]).eval()
+    m.load_state_dict(ck["model"])
+    t.model.eval()
+    x = torch.rand(1, 1, 40, 40)
+    with torch.no_grad():
+        assert torch.allclose(m(x)[1], t.model(x)[1], atol=1e-5)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+DDP_SCRIPT = r"""
+import os, sys, torch
+sys.path.insert(0, {repo!r})
+from tests.test_train_loop import sources, tiny_config
+from ride_vo.ride.train.trainer import Trainer
+torch.set_num_threads(1)
+t = Trainer(tiny_config(), sources(), [], {out!r}, device="cpu")
+for _ in range(2):
+    t.step()
+w = torch.cat([p.detach().flatten() for p in t.model.parameters()])
+torch.save(w, os.path.join({out!r}, "w%s.pt" % os.environ["RANK"]))
+torch.distributed.destroy_process_group()
+"""
+
+
+def test_ddp_two_cpu_processes_with_gloo(tmp_path: Path):
+    repo = str(Path(__file__).resolve().parents[1])
+    script = tmp_path / "ddp.py"
+    script.write_text(DDP_SCRIPT.format(repo=repo, out=str(tmp_path)))
+    port = _free_port()
+    procs = []
+    for rank in range(2):
+        env = dict(os.environ, WORLD_SIZE="2", RANK=str(rank), LOCAL_RANK=str(rank),
+                   MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), OMP_NUM_THREADS="1")  # fmt: skip
+        procs.append(subprocess.Popen([sys.executable, str(script)], env=env))
+    for p in procs:
+        assert p.wait(timeout=240) == 0
+    w0, w1 = torch.load(tmp_path / "w0.pt"), torch.load(tmp_path / "w1.pt")
+    # the ranks drew different pairs but gradients were averaged: same weights
+    assert torch.allclose(w0, w1, atol=1e-6)
+    init = torch.cat([p.detach().flatten() for p in build_model("ride-tiny").parameters()])
+    assert not torch.allclose(w0, init)
