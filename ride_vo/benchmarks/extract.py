@@ -20,6 +20,7 @@ import json
 import os
 import platform
 import statistics
+import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -322,7 +323,25 @@ def _model_files(cfg_name: str, model_dir: Path, work: Path) -> dict[str, Any]:
     return {"raw": raw, "dense": dense, "plain": plain, **info}
 
 
-def run_benchmark(args: argparse.Namespace, log: Callable[[str], None] = print) -> dict:
+def _finish(result: dict, peaks: list[dict]) -> dict:
+    """Percent of peak (best matmul of the run so far) on every row, and the targets."""
+    best = max(peaks, key=lambda p: p["peak"])
+    result["peak_gflops"] = dict(best)
+    result["peak_measurements"] = list(peaks)
+    for row in result["rows"]:
+        if "gflops" in row:
+            row["pct_peak"] = 100 * row["gflops"] / best["peak"]
+    result["targets"] = check_targets(result)
+    return result
+
+
+def run_benchmark(
+    args: argparse.Namespace,
+    log: Callable[[str], None] = print,
+    save: Callable[[dict], None] | None = None,
+) -> dict:
+    """Run the benchmark (see the module docstring); ``save(partial_result)`` is called
+    after every measurement so that an interrupted run keeps what it measured."""
     import cv2
     import onnxruntime as ort
 
@@ -339,7 +358,7 @@ def run_benchmark(args: argparse.Namespace, log: Callable[[str], None] = print) 
     reps = max(1, args.reps)
     base = read_frame(frames, 101)
     result: dict[str, Any] = {
-        "command": "ride-vo bench extract " + " ".join(getattr(args, "_argv", [])),
+        "command": " ".join(["ride-vo"] + sys.argv[1:]),
         "machine": {
             "platform": platform.platform(),
             "processor": platform.processor() or platform.machine(),
@@ -383,6 +402,8 @@ def run_benchmark(args: argparse.Namespace, log: Callable[[str], None] = print) 
             row["gflops"] = 2 * macs / med / 1e9
         row.update(extra)
         result["rows"].append(row)
+        if save is not None:
+            save(_finish(result, peaks))
         g = f" {row['gflops']:7.1f} GFLOP/s" if macs else ""
         log(f"{config:8} {row['size']:>8} {backend:24} {row['median_ms']:9.1f} ms{g}")
 
@@ -392,6 +413,21 @@ def run_benchmark(args: argparse.Namespace, log: Callable[[str], None] = print) 
     angles = [float(s) for s in args.mma_angles.split(",") if s.strip()]
     mma_imgs = [resize(read_frame(frames, i), args.mma_size) for i in mma_ids]
 
+    if not args.no_classical:
+        cv2.setNumThreads(threads)
+        sift = cv2.SIFT_create()
+        orb = cv2.ORB_create(nfeatures=10000)
+        for size in sizes:
+            img = resize(base, size)
+            for name, det in (("sift", sift), ("orb", orb)):
+                n = len(det.detectAndCompute(img, None)[0])
+                add(
+                    name,
+                    size,
+                    f"opencv {cv2.__version__}",
+                    time_call(partial(det.detectAndCompute, img, None), reps),
+                    keypoints=n,
+                )
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         for cfg_name in configs:
@@ -421,16 +457,6 @@ def run_benchmark(args: argparse.Namespace, log: Callable[[str], None] = print) 
                 img = resize(base, size)
                 x = (img.astype(np.float32) / 255.0)[None, None]
                 macs = count_macs(cfg_name, size[1], size[0])
-                if torch is not None and not args.no_torch:
-                    xt = torch.from_numpy(x)
-                    with torch.inference_mode():
-                        add(
-                            cfg_name,
-                            size,
-                            "torch eager fp32",
-                            time_call(partial(files["plain"], xt), reps),
-                            macs,
-                        )
                 add(
                     cfg_name,
                     size,
@@ -438,6 +464,14 @@ def run_benchmark(args: argparse.Namespace, log: Callable[[str], None] = print) 
                     time_call(partial(s_raw.run, None, {"image": x}), reps),
                     macs,
                 )
+                if s_int8 is not None:
+                    add(
+                        cfg_name,
+                        size,
+                        "onnxruntime int8",
+                        time_call(partial(s_int8.run, None, {"image": x}), reps),
+                        macs,
+                    )
                 if s_dense is not None:
                     add(
                         cfg_name,
@@ -457,14 +491,16 @@ def run_benchmark(args: argparse.Namespace, log: Callable[[str], None] = print) 
                         macs,
                         note="RideExtractor call: preprocess + network + top-10000 + alignment",
                     )
-                if s_int8 is not None:
-                    add(
-                        cfg_name,
-                        size,
-                        "onnxruntime int8",
-                        time_call(partial(s_int8.run, None, {"image": x}), reps),
-                        macs,
-                    )
+                if torch is not None and not args.no_torch:
+                    xt = torch.from_numpy(x)
+                    with torch.inference_mode():
+                        add(
+                            cfg_name,
+                            size,
+                            "torch eager fp32",
+                            time_call(partial(files["plain"], xt), reps),
+                            macs,
+                        )
             if s_int8 is not None and mma_imgs:
                 t = time.perf_counter()
                 mm = {}
@@ -478,36 +514,17 @@ def run_benchmark(args: argparse.Namespace, log: Callable[[str], None] = print) 
                     f"top-{args.mma_keypoints}, MNN, eps 3 px"
                 )
                 result["int8_mma"][cfg_name] = mm
+                if save is not None:
+                    save(_finish(result, peaks))
                 log(
                     f"{cfg_name}: MMA@3px fp32 {mm['fp32']['mma']:.3f} int8 {mm['int8']['mma']:.3f} "
                     f"cost {mm['cost']:+.3f} ({time.perf_counter() - t:.0f} s)"
                 )
             measure_peak(f"after {cfg_name}")
-    if not args.no_classical:
-        cv2.setNumThreads(threads)
-        sift = cv2.SIFT_create()
-        orb = cv2.ORB_create(nfeatures=10000)
-        for size in sizes:
-            img = resize(base, size)
-            for name, det in (("sift", sift), ("orb", orb)):
-                n = len(det.detectAndCompute(img, None)[0])
-                add(
-                    name,
-                    size,
-                    f"opencv {cv2.__version__}",
-                    time_call(partial(det.detectAndCompute, img, None), reps),
-                    keypoints=n,
-                )
     measure_peak("end")
-    best = max(peaks, key=lambda p: p["peak"])
-    result["peak_gflops"] = dict(best)
-    result["peak_measurements"] = peaks
-    for row in result["rows"]:
-        if "gflops" in row:
-            row["pct_peak"] = 100 * row["gflops"] / best["peak"]
     result["machine"]["loadavg_end"] = os.getloadavg()
-    result["targets"] = check_targets(result)
-    return result
+    result["complete"] = True
+    return _finish(result, peaks)
 
 
 def check_targets(result: dict) -> dict:
@@ -551,7 +568,11 @@ def markdown_table(result: dict) -> str:
         + ").",
         f"Median of {result['reps']} runs after 1 warm-up, {result['machine']['threads']} threads, "
         f"load average {result['machine']['loadavg_start'][0]:.1f} at start, "
-        f"{result['machine']['loadavg_end'][0]:.1f} at end.",
+        + (
+            f"{result['machine']['loadavg_end'][0]:.1f} at end."
+            if "loadavg_end" in result["machine"]
+            else "(run not complete: partial results)."
+        ),
         "",
         "| config | size | backend | median ms | GFLOP/s | % of peak | note |",
         "|---|---|---|---:|---:|---:|---|",
@@ -595,14 +616,17 @@ def main(args: argparse.Namespace) -> int:
 
         print(format_config_table(describe_configs()))
         return 0
-    result = run_benchmark(args)
     args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps(result, indent=2) + "\n")
-    table = markdown_table(result)
+
+    def save(partial: dict) -> None:
+        args.output.write_text(json.dumps(partial, indent=2) + "\n")
+        if args.markdown:
+            args.markdown.parent.mkdir(parents=True, exist_ok=True)
+            args.markdown.write_text(markdown_table(partial) + "\n")
+
+    result = run_benchmark(args, save=save)
+    save(result)
     print()
-    print(table)
-    if args.markdown:
-        args.markdown.parent.mkdir(parents=True, exist_ok=True)
-        args.markdown.write_text(table + "\n")
+    print(markdown_table(result))
     print(f"\nwrote {args.output}" + (f" and {args.markdown}" if args.markdown else ""))
     return 0
