@@ -430,12 +430,13 @@ class Scene:
         x256 = x32 * x32
         x256 *= x256
         x256 *= x256
-        spec = np.float32(1.6) * (x256 * x32 * x8 * x4) + np.float32(0.12) * (x16 * x8 * x4 * x2)
+        spec = np.float32(1.6) * (x256 * x32 * x8 * x4) + np.float32(0.2) * (x16 * x8 * x4 * x2)
         spec *= np.float32(self.cfg.specular) * (ndl > 0)
         cone = np.clip(-(L @ axis), 0, 1)
         E = cone * cone * cone * (np.float32(3600.0) / r2) * self._vignette
         lin = alb * (np.float32(0.9) * wrap + np.float32(0.06))[:, None]
         lin += spec[:, None]
+        E *= 1.0 - np.float32(0.6) * _sample(S.cavity, gx_, gy_)
         lin *= E[:, None]
         lin[~hit] = 0.0
         return lin

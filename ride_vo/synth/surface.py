@@ -55,6 +55,11 @@ class Surface:
         gxg, gyg = _gradients(self.g, step)
         self._grad0 = (gx0, gy0)
         self._gradg = (gxg, gyg)
+        # cavity in [0, 1]: how deep in a crease a point lies (shading only: creases catch
+        # less light and look darker, like ambient occlusion)
+        hs = cv2.GaussianBlur(self.h0.astype(np.float32), (0, 0), 1.2 / step)
+        lap = cv2.Laplacian(hs, cv2.CV_32F) / np.float32(step * step)
+        self.cavity = np.clip(-0.9 * lap, 0, 1).astype(np.float32)
 
     # ---- grids ---------------------------------------------------------------------------
     def grid(self, b: float = 0.0) -> HeightGrid:
@@ -159,10 +164,10 @@ def _pillows(
 def _tissue_heights(rng: np.random.Generator, n: int, step: float) -> np.ndarray:
     """Heights (mm) of a random tissue surface, float32, about -14..+10 mm."""
     big = _pillows(
-        rng, n, step, spacing=rng.uniform(20, 30), crease=3.5, elong=rng.uniform(1.3, 2.0)
+        rng, n, step, spacing=rng.uniform(26, 36), crease=4.5, elong=rng.uniform(1.3, 2.0)
     )
     small = _pillows(rng, n, step, spacing=rng.uniform(7, 10), crease=1.6, elong=1.2)
-    h = rng.uniform(9.0, 13.0) * big + rng.uniform(1.0, 1.8) * small
+    h = rng.uniform(12.0, 16.0) * big + rng.uniform(0.6, 1.2) * small
     h = cv2.GaussianBlur(h, (0, 0), 0.9 / step)  # round the creases
     # gentle global curvature and slope, and fine bumps (fractions of a mm)
     h += 4.0 * smooth_field(rng, (n, n), 90.0 / step)

@@ -45,7 +45,7 @@ def make_texture(
     base = base + hue_shift
     p = fractal_field(rng, shape, (40 * mm, 12 * mm), (1.0, 0.5))
     d = fractal_field(rng, shape, (25 * mm, 6 * mm), (1.0, 0.4))
-    w_pale = np.clip((p - rng.uniform(0.4, 0.9)) * 0.8, 0, 0.75)[..., None]
+    w_pale = np.clip((p - rng.uniform(0.2, 0.7)) * 0.9, 0, 0.85)[..., None]
     w_dark = np.clip((d - rng.uniform(0.2, 0.7)) * 0.6, 0, 0.6)[..., None]
     img = np.empty((n, n, 3), np.float32)
     img[:] = base
@@ -89,7 +89,7 @@ def make_texture(
     # --- micro-relief for shading (bumps, vessels slightly raised) ------------------
     nb = int(round(2 * half / bump_texel)) + 1
     bmm = 1.0 / bump_texel
-    bump = fractal_field(rng, (nb, nb), (1.5 * bmm, 0.6 * bmm), (0.022, 0.008))
+    bump = fractal_field(rng, (nb, nb), (1.5 * bmm, 0.6 * bmm), (0.014, 0.006))
     ves = cv2.resize(arteries + veins, (nb, nb), interpolation=cv2.INTER_AREA)
     bump += 0.03 * cv2.GaussianBlur(ves, (0, 0), 1.0)
     gy, gx = np.gradient(bump, bump_texel)
