@@ -218,3 +218,20 @@ def test_config_rejects_bad_values():
         SynthConfig(deform="melt")
     with pytest.raises(ValueError):
         SynthConfig(frames=0)
+
+
+def test_track_follows_material_points_through_breathing(roll_scene):
+    scene, frames = roll_scene
+    px0 = np.array([[20, 20], [50, 40], [70, 60], [10, 70]])
+    uv = frames[0].uv_left[px0[:, 1], px0[:, 0]].astype(np.float64)
+    tracks, visible = scene.track(uv)
+    assert tracks.shape == (3, 4, 2) and visible.shape == (3, 4)
+    assert np.max(np.abs(tracks[0] - px0)) < 1e-2  # float32 labels
+    assert visible[0].all()
+    for k, f in enumerate(frames):
+        ok = visible[k]
+        q = np.rint(tracks[k, ok]).astype(int)
+        inb = (q[:, 0] >= 0) & (q[:, 0] < W) & (q[:, 1] >= 0) & (q[:, 1] < H)
+        # the rendered label map at the tracked pixel names (nearly) the same material point
+        got = f.uv_left[q[inb, 1], q[inb, 0]]
+        assert np.max(np.linalg.norm(got - uv[ok][inb], axis=1)) < 0.5  # mm, one pixel's extent

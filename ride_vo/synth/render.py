@@ -223,6 +223,31 @@ class Scene:
         uv, t, _ = self._cast(frame, cam, rays)
         return uv, t
 
+    def track(
+        self, uv: np.ndarray, frames: list[int] | np.ndarray | None = None, cam: str = "left"
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Ground-truth image tracks of material points: pixels (F, N, 2) and visibility (F, N).
+
+        ``uv`` (N, 2) mm: material labels (e.g. ``SynthFrame.uv_left`` at chosen pixels).
+        A point is visible in a frame when it projects inside the image and the camera's
+        ray through that pixel hits that very point (not an occluding fold) within 1e-3 mm.
+        """
+        uv = np.asarray(uv, np.float64).reshape(-1, 2)
+        frames = list(range(self.frames)) if frames is None else [int(k) for k in frames]
+        w, h = self.cfg.size
+        px = np.full((len(frames), len(uv), 2), np.nan)
+        vis = np.zeros((len(frames), len(uv)), bool)
+        for i, k in enumerate(frames):
+            X = self.surface_point(k, uv[:, 0], uv[:, 1])
+            p, z = self.project(k, X, cam)
+            px[i] = p
+            inside = (z > 0) & (p[:, 0] >= -0.5) & (p[:, 0] <= w - 0.5)
+            inside &= (p[:, 1] >= -0.5) & (p[:, 1] <= h - 0.5)
+            if inside.any():
+                hit_uv, _ = self.raycast(k, p[inside], cam)
+                vis[i, np.flatnonzero(inside)] = np.linalg.norm(hit_uv - uv[inside], axis=1) < 1e-3
+        return px, vis
+
     # ---- rendering ------------------------------------------------------------------
     def render(self, frame: int) -> SynthFrame:
         """Render stereo frame ``frame`` (0-based)."""
