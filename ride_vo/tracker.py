@@ -71,7 +71,7 @@ class TrackerConfig:
     sgbm_block_size: int = 5
     sgbm_lr_check: str = "internal"  # internal (one SGBM pass) | mirror (second pass, stricter)
     # keyframes and tracking loss
-    kf_inlier_ratio: float = 0.75
+    kf_inlier_ratio: float = 0.5  # ORB-SLAM uses 0.75 against a local map; one keyframe here
     kf_max_rotation_deg: float = 10.0
     kf_max_translation_ratio: float = 0.08  # translation / median keyframe depth
     kf_max_frames: int = 40
