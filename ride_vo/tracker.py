@@ -71,7 +71,9 @@ class TrackerConfig:
     sgbm_block_size: int = 5
     sgbm_lr_check: str = "internal"  # internal (one SGBM pass) | mirror (second pass, stricter)
     # keyframes and tracking loss
-    kf_inlier_ratio: float = 0.5  # ORB-SLAM uses 0.75 against a local map; one keyframe here
+    kf_inlier_ratio: float = (
+        0.75  # ORB-SLAM's stereo rule (0.5 measured: fewer keyframes, mixed ATE)
+    )
     kf_max_rotation_deg: float = 10.0
     kf_max_translation_ratio: float = 0.08  # translation / median keyframe depth
     kf_max_frames: int = 40
@@ -218,7 +220,7 @@ def resolve_features(cfg: TrackerConfig) -> tuple[str, int | None, str]:
     if name == "auto":
         if default_model_path("ride-t").is_file():
             name = "ride-t"
-            note = "auto: ride-t (model/ride-t.onnx) at reduced input size"
+            note = f"auto: ride-t ({default_model_path('ride-t')}) at reduced input size"
         else:
             name = "sift"
             note = f"auto: {default_model_path('ride-t')} not found, fell back to sift"
