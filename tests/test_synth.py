@@ -235,3 +235,12 @@ def test_track_follows_material_points_through_breathing(roll_scene):
         # the rendered label map at the tracked pixel names (nearly) the same material point
         got = f.uv_left[q[inb, 1], q[inb, 0]]
         assert np.max(np.linalg.norm(got - uv[ok][inb], axis=1)) < 0.5  # mm, one pixel's extent
+
+
+def test_synth_imports_without_torch():
+    import subprocess
+    import sys
+
+    code = "import sys, ride_vo.synth, ride_vo.synth.write, ride_vo.commands.synth; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
