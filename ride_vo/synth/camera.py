@@ -6,7 +6,7 @@ baseline along +x of the left camera with no rotation, so ``x_right = R x_left +
 R = I and T = (-baseline, 0, 0) mm. Optional radial distortion (same on both cameras).
 
 Paths are expressed in the tissue frame (z into the tissue): the left camera looks at a
-wandering target point on a smoothed copy of the surface from 40-75 mm, tilted up to
+wandering target point on a smoothed copy of the surface from 42-72 mm, tilted up to
 15-20 degrees, with an in-plane roll that stays small (``gentle``) or sweeps 120-180
 degrees over the sequence (``roll``).
 """

@@ -35,8 +35,9 @@ class SynthConfig:
     """What to render. Same config (seed included) -> bit-identical output.
 
     ``size`` is (width, height) px; ``fps`` sets the timestamps (s) and the breathing
-    clock; ``breathing_mm`` is the peak tissue displacement along the tissue normal,
-    ``breathing_period_s`` its period. ``noise`` and ``blur_px`` scale the sensor model
+    clock; ``breathing_mm`` is the peak tissue displacement (mm, along the tissue frame's z,
+    i.e. towards/away from the scope, times a smooth pattern in [0.35, 1]),
+    ``breathing_period_s`` its period (b(t) = breathing_mm * sin^2(pi t / period)). ``noise`` and ``blur_px`` scale the sensor model
     (0 switches it off), ``specular`` the strength of the wet highlights.
     """
 
