@@ -138,6 +138,7 @@ def test_eval_pose_stereo_and_rolled_temporal(stereo_seq, tmp_path):
     assert (out2 / "auc_per_group.png").is_file()
     md = (out2 / "results.md").read_text()
     assert "## Per group" in md and "gap 2, roll 90" in md
+    assert "## AUC@10 by roll" in md and "| roll 0 | roll 90 |" in md
 
 
 @pytest.mark.parametrize("kind", ["render", "warp"])

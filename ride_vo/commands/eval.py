@@ -284,7 +284,7 @@ def _rotation_images(args) -> list:
 def _pose(args, out: Path) -> str:
     from ride_vo.errors import InputError
     from ride_vo.eval.pose import pose_benchmark, rolled_pair
-    from ride_vo.eval.report import md_table, plot_pose_cdf, plot_pose_groups
+    from ride_vo.eval.report import md_table, plot_pose_cdf, plot_pose_groups, pose_pivot
 
     pairs, nums, truth = [], [], ""
     for data in args.data:
@@ -339,6 +339,11 @@ def _pose(args, out: Path) -> str:
     md += md_table(heads, [row(k, v) for k, v in res.items()])
     groups = list(next(iter(res.values()))["groups"])
     if len(groups) > 1:
+        for key in ("roll", "gap"):
+            for t in th:
+                piv = pose_pivot(res, key, t)
+                if piv:
+                    md += f"\n## AUC@{t:g} by {key} (over all other groups)\n\n" + piv
         md += "\n## Per group\n\n"
         md += md_table(
             ["method", "group"] + heads[1:],

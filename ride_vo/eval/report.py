@@ -45,6 +45,45 @@ def md_table(headers: list[str], rows: list[list[Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _group_parts(group: str) -> dict[str, str]:
+    """``"gap 3, roll 90"`` -> ``{"gap": "3", "roll": "90"}``."""
+    out = {}
+    for part in group.split(","):
+        k, _, v = part.strip().partition(" ")
+        if v:
+            out[k] = v
+    return out
+
+
+def pose_pivot(results: dict, key: str, thr: float) -> str:
+    """Markdown table of AUC@thr per method (rows) and per value of ``key`` (``roll`` or
+    ``gap``) over all other groups (columns), from :func:`ride_vo.eval.pose.pose_benchmark`
+    results."""
+    from ride_vo.eval.metrics import pose_auc
+
+    values: list[str] = []
+    for r in results.values():
+        for p in r["pairs"]:
+            v = _group_parts(p["group"]).get(key)
+            if v is not None and v not in values:
+                values.append(v)
+    if len(values) < 2:
+        return ""
+    values.sort(key=float)
+    rows = []
+    for label, r in results.items():
+        row: list[Any] = [label]
+        for v in values:
+            errs = [
+                float("inf") if p["error_deg"] is None else p["error_deg"]
+                for p in r["pairs"]
+                if _group_parts(p["group"]).get(key) == v
+            ]
+            row.append(pose_auc(errs, [thr])[float(thr)] if errs else float("nan"))
+        rows.append(row)
+    return md_table(["method"] + [f"{key} {v}" for v in values], rows)
+
+
 def _plt():
     import matplotlib
 
