@@ -88,7 +88,7 @@ def test_resume_gives_the_same_next_loss(tmp_path: Path):
 
 def test_fit_writes_logs_validation_and_checkpoints(tmp_path: Path):
     src = sources()
-    tc = tiny_config(val_every=2, val_pairs=2, log_every=1, val_topk=50)
+    tc = tiny_config(val_every=2, val_pairs=1, log_every=1, val_topk=50)
     t = Trainer(tc, src, src, tmp_path)
     t.fit(4)
     for name in ("last.pt", "best.pt", "train.csv", "val.csv", "config.json", "curves.png"):

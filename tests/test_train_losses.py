@@ -13,13 +13,14 @@ pytest.importorskip("e2cnn")
 from ride_vo.ride.train import losses, pairs  # noqa: E402
 
 
-def test_dual_softmax_blocks_match_dense_and_gradients():
+@pytest.mark.parametrize("method", ["fused", "checkpoint"])
+def test_dual_softmax_blocks_match_dense_and_gradients(method):
     g = torch.Generator().manual_seed(0)
     da = torch.nn.functional.normalize(torch.randn(37, 8, generator=g), dim=1).requires_grad_()
     db = torch.nn.functional.normalize(torch.randn(29, 8, generator=g), dim=1).requires_grad_()
     ia = torch.tensor([0, 3, 5, 36])
     ib = torch.tensor([1, 3, 28, 0])
-    loss, nn_ab, nn_ba = losses.description_loss(da, db, ia, ib, 20.0, block=5)
+    loss, nn_ab, nn_ba = losses.description_loss(da, db, ia, ib, 20.0, block=5, method=method)
     s = da @ db.t() * 20
     p = torch.softmax(s, 1) * torch.softmax(s, 0)
     ref = -torch.log(p[ia, ib]).mean()

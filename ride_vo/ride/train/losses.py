@@ -11,8 +11,9 @@ of B relative to A at each correspondence (e2cnn: B's fields are A's rolled by +
 * ``description_loss``: ``-log P(i_A, i_B)`` averaged over the correspondences, with
   ``P = softmax_rows(S) * softmax_cols(S)``, ``S = D_A D_B^T / T`` on L2-normalised
   descriptors and T = 1/20. S is never held whole: it is built in row blocks, and each
-  block is recomputed in backward (``torch.utils.checkpoint``), so memory is
-  O(block * N) instead of O(N^2). The same pass gives the mutual nearest neighbours.
+  block is recomputed in backward (``torch.utils.checkpoint``, or the equivalent fused
+  backward that is the default), so memory is O(block * N) instead of O(N^2). The same
+  pass gives the mutual nearest neighbours.
 * ``keypoint_loss``: BCE of the score logits against the cycle-consistency labels (a
   correspondence is positive when A's and B's mutual nearest neighbours are each other and
   equal the ground truth), over the pixels that have a correspondence, A's and B's terms
@@ -68,27 +69,86 @@ def _block_stats(da: torch.Tensor, db: torch.Tensor, inv_temp: float):
     return torch.logsumexp(s, dim=1), torch.logsumexp(s, dim=0), amax, vmax, imax
 
 
+class _FusedDualSoftmaxLSE(torch.autograd.Function):
+    """Row/column log-sum-exp of S = da db^T * t in row blocks, S recomputed in backward.
+
+    The same memory bound as checkpointing each block, with fewer passes over S: the
+    forward keeps no block; the backward rebuilds each block once and forms
+    dL/dS = g_row * softmax_rows(S) + g_col * softmax_cols(S) from the saved LSEs.
+    """
+
+    @staticmethod
+    def forward(ctx, da, db, inv_temp: float, block: int):
+        row_parts, col_parts, nn_ab = [], [], []
+        best_v = torch.full((db.shape[0],), -float("inf"), device=db.device, dtype=da.dtype)
+        nn_ba = torch.zeros(db.shape[0], dtype=torch.long, device=db.device)
+        for i in range(0, da.shape[0], block):
+            s = (da[i : i + block] @ db.t()) * inv_temp
+            vmax, imax = s.max(dim=0)  # column maxima: B's best A within the block
+            rmax, ramax = s.max(dim=1)  # row maxima: A's best B
+            nn_ab.append(ramax)
+            row_parts.append(rmax + torch.exp(s - rmax[:, None]).sum(1).log())
+            col_parts.append(vmax + torch.exp(s - vmax[None, :]).sum(0).log())
+            better = vmax > best_v
+            best_v = torch.where(better, vmax, best_v)
+            nn_ba = torch.where(better, imax + i, nn_ba)
+        row_lse = torch.cat(row_parts)
+        col_lse = torch.logsumexp(torch.stack(col_parts), dim=0)
+        nn_ab = torch.cat(nn_ab)
+        ctx.save_for_backward(da, db, row_lse, col_lse)
+        ctx.inv_temp, ctx.block = inv_temp, block
+        ctx.mark_non_differentiable(nn_ab, nn_ba)
+        return row_lse, col_lse, nn_ab, nn_ba
+
+    @staticmethod
+    def backward(ctx, g_row, g_col, _g1, _g2):
+        da, db, row_lse, col_lse = ctx.saved_tensors
+        t, block = ctx.inv_temp, ctx.block
+        if g_row is None:
+            g_row = torch.zeros_like(row_lse)
+        if g_col is None:
+            g_col = torch.zeros_like(col_lse)
+        grad_a = torch.empty_like(da)
+        grad_b = torch.zeros_like(db)
+        for i in range(0, da.shape[0], block):
+            a = da[i : i + block]
+            s = (a @ db.t()) * t
+            gs = torch.exp(s - row_lse[i : i + block, None]).mul_(g_row[i : i + block, None])
+            gs.add_(torch.exp_(s.sub_(col_lse[None, :])).mul_(g_col[None, :]))
+            grad_a[i : i + block] = (gs @ db) * t
+            grad_b.addmm_(gs.t(), a, alpha=t)
+        return grad_a, grad_b, None, None
+
+
 def dual_softmax_stats(
     da: torch.Tensor,
     db: torch.Tensor,
     inv_temp: float = 20.0,
     block: int = 2048,
-    use_checkpoint: bool = True,
+    method: str = "fused",
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Row and column log-sum-exp of S = da db^T * inv_temp, and mutual nearest neighbours.
 
     ``da`` [N_A, D], ``db`` [N_B, D] (normalised). Returns (row_lse [N_A], col_lse [N_B],
     nn_ab [N_A] best B for each A, nn_ba [N_B] best A for each B); only the LSEs carry
-    gradients. Row blocks of ``block`` rows bound the memory; with ``use_checkpoint`` each
-    block's S is recomputed in backward instead of being kept.
+    gradients. Row blocks of ``block`` rows bound the memory to O(block * N_B): with
+    ``method="checkpoint"`` each block goes through ``torch.utils.checkpoint`` (recomputed
+    in backward); ``"fused"`` (default, about a third fewer passes over S on CPU) does
+    the same recomputation in a hand-written backward; ``"dense"`` keeps S whole.
     """
+    if method == "fused":
+        return _FusedDualSoftmaxLSE.apply(da, db, inv_temp, block)
     row_parts, col_parts, nn_ab = [], [], []
     best_v = torch.full((db.shape[0],), -float("inf"), device=db.device)
     nn_ba = torch.zeros(db.shape[0], dtype=torch.long, device=db.device)
     grad = torch.is_grad_enabled() and (da.requires_grad or db.requires_grad)
+    if method == "dense":
+        block = da.shape[0]
+    elif method != "checkpoint":
+        raise ValueError(f"method must be fused, checkpoint or dense, not {method!r}")
     for i in range(0, da.shape[0], block):
         blk = da[i : i + block]
-        if use_checkpoint and grad:
+        if method == "checkpoint" and grad:
             r, c, am, vmax, imax = checkpoint(_block_stats, blk, db, inv_temp, use_reentrant=False)
         else:
             r, c, am, vmax, imax = _block_stats(blk, db, inv_temp)
@@ -110,12 +170,13 @@ def description_loss(
     ib: torch.Tensor,
     inv_temp: float = 20.0,
     block: int = 2048,
+    method: str = "fused",
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """NLL of the dual-softmax at the correspondences; also returns (nn_ab, nn_ba).
 
     -log P(i, j) = row_lse(i) + col_lse(j) - 2 S(i, j).
     """
-    row_lse, col_lse, nn_ab, nn_ba = dual_softmax_stats(da, db, inv_temp, block)
+    row_lse, col_lse, nn_ab, nn_ba = dual_softmax_stats(da, db, inv_temp, block, method)
     s_pos = (da[ia] * db[ib]).sum(1) * inv_temp
     nll = row_lse[ia] + col_lse[ib] - 2 * s_pos
     return nll.mean() if ia.numel() else da.sum() * 0.0, nn_ab, nn_ba
