@@ -73,3 +73,13 @@ def test_benchmark_with_a_perfect_tracker_scores_zero():
     res = T.tracking_benchmark(frames, labels, [Perfect()], gms=False)["perfect"]
     assert res["mean_error"] == pytest.approx(0.0, abs=1e-6)
     assert len(res["per_point"]) == 20 and list(res["per_frame"]) == ["000020", "000030"]
+
+
+def test_no_motion_error_is_the_motion_scale():
+    ref = np.c_[np.random.default_rng(0).uniform(10, 90, (20, 2)), np.ones(20)]
+    moved = ref.copy()
+    moved[:, 0] += 3.0
+    hidden = moved.copy()
+    hidden[:5] = 0.0  # missing labels are skipped
+    labels = {"000010": ref, "000020": moved, "000030": hidden}
+    assert T.no_motion_error(labels, 100) == pytest.approx(0.03)

@@ -417,6 +417,7 @@ def _pose_pairs(args, data: str):
 
 def _tracking(args, out: Path) -> str:
     import cv2
+    import numpy as np
 
     from ride_vo.datasets.images import read_image
     from ride_vo.errors import InputError
@@ -456,6 +457,7 @@ def _tracking(args, out: Path) -> str:
         res = T.tracking_benchmark(
             frames, labels, methods, gms=not args.no_gms, progress=bar.update
         )
+    still = T.no_motion_error(labels, frames(next(iter(labels))).shape[0])
     md = _header(
         "Tissue tracking (SuPeR protocol)",
         [
@@ -472,15 +474,22 @@ def _tracking(args, out: Path) -> str:
             [
                 k,
                 v["mean_error"] if v["mean_error"] is not None else float("nan"),
-                float(max(v["per_point"])),
+                float(np.nanmax(v["per_point"])),
                 f"{v['mean_matches']:.0f}",
             ]
             for k, v in res.items()
-        ],
+        ]
+        + [["(no motion: points left in place)", still, float("nan"), "-"]],
+        digits=4,
     )
     plot_tracking(res, out / "tracking_per_point.png")
     md += "\n![per-point error](tracking_per_point.png)\n"
-    payload = {"experiment": "tracking", "data": str(data), "results": res}
+    payload = {
+        "experiment": "tracking",
+        "data": str(data),
+        "no_motion_error": still,
+        "results": res,
+    }
     return _finish(out, md, payload)
 
 

@@ -32,12 +32,12 @@ def write_json(path: str | Path, obj: Any) -> None:
     tmp.replace(path)
 
 
-def md_table(headers: list[str], rows: list[list[Any]]) -> str:
-    """A GitHub Markdown table; floats with 3 decimals."""
+def md_table(headers: list[str], rows: list[list[Any]], digits: int = 3) -> str:
+    """A GitHub Markdown table; floats with ``digits`` decimals, non-finite as '-'."""
 
     def cell(v: Any) -> str:
         if isinstance(v, float | np.floating):
-            return "-" if not np.isfinite(v) else f"{v:.3f}"
+            return "-" if not np.isfinite(v) else f"{v:.{digits}f}"
         return str(v)
 
     lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
@@ -167,6 +167,7 @@ def plot_tracking(results: dict, path: str | Path) -> None:
         ax.bar(
             x, pp, width=0.8 / max(n, 1), label=f"{label} (mean {results[label]['mean_error']:.4f})"
         )
+    ax.set_xticks(range(max(len(r["per_point"]) for r in results.values())))
     ax.set_xlabel("tracked point")
     ax.set_ylabel("mean error / image height")
     ax.grid(alpha=0.3, axis="y")

@@ -192,6 +192,20 @@ def tracking_benchmark(
     return out
 
 
+def no_motion_error(labels: dict[str, np.ndarray], height: int) -> float:
+    """The protocol's error if every point stayed where the first labelled frame has it:
+    the scale of the motion to be tracked (distance / image height)."""
+    keys = list(labels)
+    ref, ref_ok = labels_xy(labels[keys[0]])
+    errs = []
+    for k in keys[1:]:
+        xy, ok = labels_xy(labels[k])
+        ok &= ref_ok
+        errs.append(np.linalg.norm(xy[ok] - ref[ok], axis=1) / height)
+    e = np.concatenate(errs) if errs else np.zeros(0)
+    return float(e.mean()) if len(e) else float("nan")
+
+
 def _nanmean(a: np.ndarray, axis: int | None = None):
     """nanmean that returns NaN for all-NaN slices without a warning."""
     a = np.asarray(a, np.float64)
