@@ -400,6 +400,10 @@ def run_benchmark(
         }
         if macs:
             row["gflops"] = 2 * macs / med / 1e9
+            # the machine is shared: a peak measured right after this row, too
+            local = matmul_peak_gflops(reps=2, threads=threads)["peak"]
+            row["peak_local_gflops"] = local
+            row["pct_peak_local"] = 100 * row["gflops"] / local
         row.update(extra)
         result["rows"].append(row)
         if save is not None:
@@ -536,7 +540,12 @@ def check_targets(result: dict) -> dict:
         if r["backend"] != "onnxruntime fp32":
             continue
         key = f"{r['config']} {r['size']}"
-        t = {"fp32_pct_peak": r.get("pct_peak"), "fp32_ge_60pct": (r.get("pct_peak") or 0) >= 60}
+        t = {
+            "fp32_pct_peak": r.get("pct_peak"),
+            "fp32_pct_peak_local": r.get("pct_peak_local"),
+            "fp32_ge_60pct": (r.get("pct_peak") or 0) >= 60,
+            "fp32_ge_60pct_local": (r.get("pct_peak_local") or 0) >= 60,
+        }
         q = [
             s
             for s in rows
@@ -574,15 +583,20 @@ def markdown_table(result: dict) -> str:
             else "(run not complete: partial results)."
         ),
         "",
-        "| config | size | backend | median ms | GFLOP/s | % of peak | note |",
-        "|---|---|---|---:|---:|---:|---|",
+        "| config | size | backend | median ms | GFLOP/s | % of run's best peak | % of peak measured right after | note |",
+        "|---|---|---|---:|---:|---:|---:|---|",
     ]
     for r in result["rows"]:
         g = f"{r['gflops']:.1f}" if "gflops" in r else ""
         p = f"{r['pct_peak']:.0f}" if "pct_peak" in r else ""
+        pl = (
+            f"{r['pct_peak_local']:.0f} (of {r['peak_local_gflops']:.0f})"
+            if "pct_peak_local" in r
+            else ""
+        )
         note = f"{r['keypoints']} keypoints" if "keypoints" in r else ""
         lines.append(
-            f"| {r['config']} | {r['size']} | {r['backend']} | {r['median_ms']:.1f} | {g} | {p} | {note} |"
+            f"| {r['config']} | {r['size']} | {r['backend']} | {r['median_ms']:.1f} | {g} | {p} | {pl} | {note} |"
         )
     if result["int8_mma"]:
         lines += [
@@ -597,15 +611,17 @@ def markdown_table(result: dict) -> str:
             )
     lines += [
         "",
-        "| config size | fp32 % of peak | >= 60 %? | int8 speed-up | int8 MMA cost | int8 target met? |",
-        "|---|---:|---|---:|---:|---|",
+        "| config size | fp32 % of run's best peak | % of peak right after | >= 60 %? (best / right after) | int8 speed-up | int8 MMA cost | int8 target met? |",
+        "|---|---:|---:|---|---:|---:|---|",
     ]
     for k, t in result["targets"].items():
         sp = f"{t['int8_speedup']:.2f}x" if "int8_speedup" in t else ""
         cost = f"{t['int8_mma_cost']:+.3f}" if t.get("int8_mma_cost") is not None else ""
         met = ("yes" if t.get("int8_target_met") else "no") if "int8_speedup" in t else ""
         lines.append(
-            f"| {k} | {t['fp32_pct_peak']:.0f} | {'yes' if t['fp32_ge_60pct'] else 'no'} | {sp} | {cost} | {met} |"
+            f"| {k} | {t['fp32_pct_peak']:.0f} | {t['fp32_pct_peak_local'] or 0:.0f} | "
+            f"{'yes' if t['fp32_ge_60pct'] else 'no'} / {'yes' if t['fp32_ge_60pct_local'] else 'no'} | "
+            f"{sp} | {cost} | {met} |"
         )
     return "\n".join(lines)
 
