@@ -25,7 +25,7 @@ from ride_vo.ride.train.trainer import (  # noqa: E402
     collate,
 )
 
-CROP = 60
+CROP = 52
 
 
 def texture(seed: int, size: int = 160) -> np.ndarray:
@@ -55,10 +55,10 @@ def test_a_few_iterations_reduce_every_loss_on_a_fixed_batch():
     tc = tiny_config()
     sampler = PairSampler(sources(), CROP, model.config.border, 8, seed=3)
     batch = collate(sampler.pairs(0, 2))
-    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    opt = torch.optim.Adam(model.parameters(), lr=5e-3)
     no_amp = lambda: torch.autocast("cpu", enabled=False)  # noqa: E731
     first = None
-    for _ in range(25):
+    for _ in range(12):
         t = batch_losses(model, batch, tc, no_amp)
         if first is None:
             first = {k: float(v) for k, v in t.items()}

@@ -2,10 +2,11 @@
 # Background CPU training of the shipped ride-t weights (issue 5). Resumable:
 #   bash tools/train_ride_t.sh          # first start
 #   bash tools/train_ride_t.sh --resume # continue from checkpoints/ride-t/last.pt
-# Crop 100 px (64 px maps) instead of the paper's 182 px and batch 1 instead of 2: on the
-# shared 2-core CPU one iteration at 182 px took ~70 s (the dense 21316^2 score matrix
-# dominates), at 118 px ~10-33 s (load-dependent); 100 px halves that again. Frames 101-191 of scared_d9_640 are evaluation data and
-# are excluded by the range :1-100 (the loader refuses them anyway).
+# Crop 100 px (64 px maps) instead of the paper's 182 px, batch 1 instead of 2: on the
+# shared 2-core CPU (load average 8-19 from other jobs) one iteration took ~70 s at 182 px
+# (the dense 21316^2 score matrix dominates), 10-33 s at 118 px and ~13 s at 100 px.
+# Frames 101-191 of scared_d9_640 are evaluation data and are excluded by the range
+# :1-100 (the loader refuses them anyway).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA=${RIDE_VO_SHARED_DATA:-../shared/data}
