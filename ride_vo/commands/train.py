@@ -56,6 +56,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--val-every", type=int, default=500, help="validate every n iterations")
     p.add_argument("--val-pairs", type=int, default=8, help="validation pairs of each kind")
+    p.add_argument(
+        "--best-by",
+        choices=["loss", "mma"],
+        default="loss",
+        help="best.pt criterion: validation loss (default) or rotated-pair MMA@3",
+    )
     p.add_argument("--checkpoint-every", type=int, default=500, help="save every n iterations")
     p.add_argument("--checkpoint-minutes", type=float, default=5.0, help="and every n minutes")
     p.add_argument("--log-every", type=int, default=10, help="CSV row every n iterations")
@@ -112,6 +118,7 @@ def main(args: argparse.Namespace) -> int:
         rotation_deg=args.rotation,
         val_every=args.val_every,
         val_pairs=args.val_pairs,
+        best_by=args.best_by,
         checkpoint_every=args.checkpoint_every,
         checkpoint_minutes=args.checkpoint_minutes,
         log_every=args.log_every,

@@ -7,8 +7,9 @@ as e2cnn needs), Adam's state, the AMP scaler, torch's RNG state, the iteration,
 validation score and the elapsed wall time.
 
 Files in ``out``: ``last.pt`` (every ``checkpoint_every`` iterations or
-``checkpoint_minutes`` minutes, written atomically), ``best.pt`` (best validation
-rotation-MMA@3, ties broken by the lower validation loss), ``train.csv`` (mean loss terms
+``checkpoint_minutes`` minutes, written atomically), ``best.pt`` (lowest validation
+loss ``lambda_O L_O + L_D + L_K`` on held-out pairs, or with ``best_by="mma"`` the highest
+rotation-MMA@3), ``train.csv`` (mean loss terms
 per ``log_every`` iterations), ``val.csv`` and ``config.json``.
 
 DDP: under ``torchrun`` (``WORLD_SIZE`` > 1) every rank draws its own pairs and gradients
@@ -69,6 +70,7 @@ class TrainConfig:
     val_every: int = 500
     val_pairs: int = 8
     val_topk: int = 500
+    best_by: str = "loss"  # "loss": lowest validation loss; "mma": highest rotated MMA@3
     checkpoint_every: int = 500
     checkpoint_minutes: float = 5.0
     log_every: int = 10
@@ -340,7 +342,7 @@ class Trainer:
             self.val_h = validation_pairs(vs, tc.val_pairs, tc.crop, self.border, G, tc.seed)
             self.val_r = rotated_pairs(vs, tc.val_pairs, tc.crop, self.border, G, tc.seed)
         self.iteration = 0
-        self.best: tuple[float, float] | None = None  # (mma3, -loss), larger is better
+        self.best: tuple[float, float] | None = None  # larger is better (see _score)
         self.elapsed = 0.0
         self.data_description = data_description or []
 
@@ -359,6 +361,7 @@ class Trainer:
             "scaler": self.scaler.state_dict(),
             "iteration": self.iteration,
             "best": self.best,
+            "best_by": self.tc.best_by,
             "elapsed_s": self.elapsed,
             "torch_rng": torch.get_rng_state(),
             "train_config": asdict(self.tc),
@@ -385,6 +388,8 @@ class Trainer:
             self.scaler.load_state_dict(ck["scaler"])
         self.iteration = int(ck["iteration"])
         self.best = tuple(ck["best"]) if ck.get("best") is not None else None
+        if ck.get("best_by", "mma") != self.tc.best_by:
+            self.best = None  # another criterion: the next validation writes best.pt
         self.elapsed = float(ck.get("elapsed_s", 0.0))
         if ck.get("torch_rng") is not None:
             torch.set_rng_state(ck["torch_rng"].cpu())
@@ -423,6 +428,10 @@ class Trainer:
         finally:
             m.train()
         return res
+
+    def _score(self, v: dict[str, float]) -> tuple[float, float]:
+        mma, loss = v.get("mma3_rot", 0.0), -v.get("loss", 0.0)
+        return (loss, mma) if self.tc.best_by == "loss" else (mma, loss)
 
     # -- the loop
     def fit(self, iterations: int | None = None) -> None:
@@ -481,7 +490,7 @@ class Trainer:
             if tc.val_every and (it % tc.val_every == 0 or it == total):
                 t0 = time.monotonic()
                 v = self.validate()
-                score = (v.get("mma3_rot", 0.0), -v.get("loss", 0.0))
+                score = self._score(v)
                 is_best = self.best is None or score > tuple(self.best)
                 if is_best:
                     self.best = score
