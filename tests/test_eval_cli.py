@@ -135,7 +135,7 @@ def test_eval_pose_stereo_and_rolled_temporal(stereo_seq, tmp_path):
         "gap 2, roll 0",
         "gap 2, roll 90",
     }
-    assert (out2 / "auc_per_group.png").is_file()
+    assert (out2 / "auc_by_roll.png").is_file() and (out2 / "auc_by_gap.png").is_file()
     md = (out2 / "results.md").read_text()
     assert "## Per group" in md and "gap 2, roll 90" in md
     assert "## AUC@10 by roll" in md and "| roll 0 | roll 90 |" in md

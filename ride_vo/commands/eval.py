@@ -284,7 +284,14 @@ def _rotation_images(args) -> list:
 def _pose(args, out: Path) -> str:
     from ride_vo.errors import InputError
     from ride_vo.eval.pose import pose_benchmark, rolled_pair
-    from ride_vo.eval.report import md_table, plot_pose_cdf, plot_pose_groups, pose_pivot
+    from ride_vo.eval.report import (
+        md_table,
+        plot_pose_by,
+        plot_pose_cdf,
+        plot_pose_groups,
+        pose_by,
+        pose_pivot,
+    )
 
     pairs, nums, truth = [], [], ""
     for data in args.data:
@@ -349,8 +356,16 @@ def _pose(args, out: Path) -> str:
             ["method", "group"] + heads[1:],
             [[k, g] + row(k, v["groups"][g])[1:] for k, v in res.items() for g in groups],
         )
-        plot_pose_groups(res, out / "auc_per_group.png", "pair group", thr=th[min(1, len(th) - 1)])
-        md += "\n![AUC per group](auc_per_group.png)\n"
+        mid = th[min(1, len(th) - 1)]
+        plotted = False
+        for key in ("roll", "gap"):
+            if len(pose_by(res, key, mid)[0]) > 1:
+                plot_pose_by(res, key, out / f"auc_by_{key}.png", thr=mid)
+                md += f"\n![AUC@{mid:g} by {key}](auc_by_{key}.png)\n"
+                plotted = True
+        if not plotted:
+            plot_pose_groups(res, out / "auc_per_group.png", "pair group", thr=mid)
+            md += "\n![AUC per group](auc_per_group.png)\n"
     plot_pose_cdf(res, out / "pose_error_cdf.png", max_deg=max(th))
     md += "\n![pose error CDF](pose_error_cdf.png)\n"
     payload = {

@@ -55,10 +55,9 @@ def _group_parts(group: str) -> dict[str, str]:
     return out
 
 
-def pose_pivot(results: dict, key: str, thr: float) -> str:
-    """Markdown table of AUC@thr per method (rows) and per value of ``key`` (``roll`` or
-    ``gap``) over all other groups (columns), from :func:`ride_vo.eval.pose.pose_benchmark`
-    results."""
+def pose_by(results: dict, key: str, thr: float) -> tuple[list[str], dict[str, list[float]]]:
+    """AUC@thr per method for each value of ``key`` (``roll``/``gap``) pooled over the other
+    groups: (sorted values, {method: [auc per value]})."""
     from ride_vo.eval.metrics import pose_auc
 
     values: list[str] = []
@@ -67,12 +66,10 @@ def pose_pivot(results: dict, key: str, thr: float) -> str:
             v = _group_parts(p["group"]).get(key)
             if v is not None and v not in values:
                 values.append(v)
-    if len(values) < 2:
-        return ""
     values.sort(key=float)
-    rows = []
+    out = {}
     for label, r in results.items():
-        row: list[Any] = [label]
+        row = []
         for v in values:
             errs = [
                 float("inf") if p["error_deg"] is None else p["error_deg"]
@@ -80,7 +77,35 @@ def pose_pivot(results: dict, key: str, thr: float) -> str:
                 if _group_parts(p["group"]).get(key) == v
             ]
             row.append(pose_auc(errs, [thr])[float(thr)] if errs else float("nan"))
-        rows.append(row)
+        out[label] = row
+    return values, out
+
+
+def plot_pose_by(results: dict, key: str, path: str | Path, thr: float = 10.0) -> None:
+    """AUC@thr against the roll angle or frame gap, one line per method."""
+    values, table = pose_by(results, key, thr)
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    x = [float(v) for v in values]
+    for label, row in table.items():
+        ax.plot(x, row, "o-", label=label)
+    ax.set_xticks(x)
+    ax.set_xlabel("roll of the second image (degrees)" if key == "roll" else f"frame {key}")
+    ax.set_ylabel(f"pose AUC @ {thr:g} deg")
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def pose_pivot(results: dict, key: str, thr: float) -> str:
+    """Markdown table of :func:`pose_by` (empty when ``key`` has under two values)."""
+    values, table = pose_by(results, key, thr)
+    if len(values) < 2:
+        return ""
+    rows = [[label] + row for label, row in table.items()]
     return md_table(["method"] + [f"{key} {v}" for v in values], rows)
 
 
