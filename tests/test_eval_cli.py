@@ -235,3 +235,31 @@ def test_eval_bad_input_is_one_line_error(tmp_path, capsys):
         ]
     )
     assert rc != 0
+
+
+def test_method_lists_and_missing_model_message(tmp_path, monkeypatch, capsys):
+    from ride_vo.errors import InputError
+    from ride_vo.eval.methods import expand_methods, parse_methods
+
+    labels = [
+        m.label
+        for m in expand_methods(["sift", "orb", "ride-t"], ["mnn", "dual_softmax"], sift_ratio=True)
+    ]
+    assert labels == [
+        "sift:mnn",
+        "sift:dual_softmax",
+        "sift:ratio",
+        "orb:mnn",
+        "ride-t:mnn",
+        "ride-t:dual_softmax",
+    ]  # no dual-softmax on binary ORB descriptors
+    with pytest.raises(InputError, match="unknown matcher"):
+        parse_methods(["sift:nearest"])
+    # a learned extractor without its model file: one clear line, non-zero exit
+    monkeypatch.setenv("RIDE_VO_MODEL_DIR", str(tmp_path / "no-models"))
+    p = tmp_path / "img.png"
+    cv2.imwrite(str(p), _texture())
+    rc = _run(["rotation", str(p), "--features", "ride-t", "-o", str(tmp_path / "o"), "-q"])
+    assert rc != 0
+    err = capsys.readouterr().err
+    assert "ride-t.onnx" in err and "Traceback" not in err

@@ -1,10 +1,8 @@
 """Methods under evaluation: an extractor by name plus a matcher.
 
 A method is written ``NAME[:MATCHER]`` (``sift:ratio``, ``ride-t:dual_softmax``, ``orb``),
-the matcher defaulting to ``mnn``. Extractors come from :func:`ride_vo.features.load_extractor`;
-matching from :func:`ride_vo.matching.match` when that module exists, else from the small
-reference matchers here (MNN, Lowe's ratio test, dual-softmax), so that evaluation runs on
-any checkout.
+the matcher defaulting to ``mnn``. Extractors come from :func:`ride_vo.features.load_extractor`,
+matching from :func:`ride_vo.matching.match`.
 """
 
 from __future__ import annotations
@@ -18,9 +16,6 @@ from ride_vo.errors import InputError
 from ride_vo.features.base import Features
 
 MATCHERS = ("mnn", "ratio", "dual_softmax")
-RATIO = 0.8  # Lowe's ratio test threshold
-DS_TEMPERATURE = 0.1  # the paper's dual-softmax temperature and threshold
-DS_THRESHOLD = 0.9
 
 
 @dataclass
@@ -93,58 +88,11 @@ def expand_methods(
 
 
 def match_features(f0: Features, f1: Features, matcher: str = "mnn") -> np.ndarray:
-    """Match two feature sets -> (M, 2) int64 index pairs (i into f0, j into f1)."""
+    """Match two feature sets with :func:`ride_vo.matching.match` -> (M, 2) int64 index
+    pairs (i into f0, j into f1). Its defaults are the paper's: ratio 0.8; dual-softmax
+    temperature 0.1, threshold 0.9."""
+    from ride_vo.matching import match
+
     if len(f0) == 0 or len(f1) == 0:
         return np.zeros((0, 2), np.int64)
-    try:
-        from ride_vo.matching import match as _match  # the project's matcher, when built
-    except ImportError:
-        _match = None
-    if _match is not None:
-        m = _match(f0, f1, method=matcher)
-        idx = getattr(m, "indices", m)
-        if isinstance(idx, tuple):
-            idx = np.stack(idx, axis=1)
-        return np.asarray(idx, np.int64).reshape(-1, 2)
-    return reference_match(f0.descriptors, f1.descriptors, matcher)
-
-
-def reference_match(d0: np.ndarray, d1: np.ndarray, matcher: str = "mnn") -> np.ndarray:
-    """Reference matchers on descriptor arrays (OpenCV brute force where it is faster).
-
-    mnn: mutual nearest neighbours (cosine for float, Hamming for binary); ratio: nearest
-    neighbour with distance < RATIO x second nearest (L2 on unit vectors); dual_softmax:
-    P = softmax_rows(S/T) * softmax_cols(S/T) on cosine similarity S, mutual, P > 0.9.
-    """
-    import cv2
-
-    binary = d0.dtype == np.uint8
-    norm = cv2.NORM_HAMMING if binary else cv2.NORM_L2
-    a = np.ascontiguousarray(d0 if binary else d0.astype(np.float32))
-    b = np.ascontiguousarray(d1 if binary else d1.astype(np.float32))
-    if matcher == "mnn":
-        ms = cv2.BFMatcher(norm, crossCheck=True).match(a, b)
-        return np.array([[m.queryIdx, m.trainIdx] for m in ms], np.int64).reshape(-1, 2)
-    if matcher == "ratio":
-        if len(b) < 2:
-            return np.zeros((0, 2), np.int64)
-        knn = cv2.BFMatcher(norm).knnMatch(a, b, k=2)
-        out = [[p[0].queryIdx, p[0].trainIdx] for p in knn if len(p) == 2]
-        keep = [p[0].distance < RATIO * p[1].distance for p in knn if len(p) == 2]
-        return np.array(out, np.int64).reshape(-1, 2)[np.array(keep, bool)]
-    if matcher == "dual_softmax":
-        if binary:
-            raise InputError("dual_softmax needs float descriptors (not ORB/AKAZE)")
-        S = (a @ b.T) / DS_TEMPERATURE
-        r = np.exp(S - S.max(1, keepdims=True))
-        r /= r.sum(1, keepdims=True)
-        c = np.exp(S - S.max(0, keepdims=True))
-        c /= c.sum(0, keepdims=True)
-        P = r * c
-        del S, r, c
-        i = np.arange(len(a))
-        j = P.argmax(1)
-        mutual = P.argmax(0)[j] == i
-        keep = mutual & (P[i, j] > DS_THRESHOLD)
-        return np.stack([i[keep], j[keep]], 1).astype(np.int64)
-    raise InputError(f"unknown matcher {matcher!r}; choose from {MATCHERS}")
+    return np.asarray(match(f0, f1, method=matcher), np.int64).reshape(-1, 2)
