@@ -144,3 +144,23 @@ def test_ddp_two_cpu_processes_with_gloo(tmp_path: Path):
     assert torch.allclose(w0, w1, atol=1e-6)
     init = torch.cat([p.detach().flatten() for p in build_model("ride-tiny").parameters()])
     assert not torch.allclose(w0, init)
+
+
+def test_cli_train_and_resume(tmp_path: Path):
+    from ride_vo.cli import main
+
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(folder / f"f{i}.png"), texture(i))
+    out = tmp_path / "run"
+    common = ["train", "--config", "ride-tiny", "--data", str(folder), "--out", str(out),
+              "--crop-size", str(CROP), "--batch", "1", "--val-every", "0", "--no-progress",
+              "--holdout-every", "0", "--block", "128", "--log-every", "1"]  # fmt: skip
+    assert main(common + ["--iterations", "2"]) == 0
+    assert main(common + ["--iterations", "2"]) == 2  # refuses to overwrite without --resume
+    assert main(common + ["--iterations", "3", "--resume"]) == 0
+    ck = torch.load(out / "last.pt", weights_only=False)
+    assert ck["iteration"] == 3
+    rows = (out / "train.csv").read_text().splitlines()
+    assert [r.split(",")[0] for r in rows[1:]] == ["1", "2", "3"]

@@ -94,6 +94,17 @@ def main(args: argparse.Namespace) -> int:
     if not args.resume and (out / "last.pt").exists():
         raise InputError(f"train: {out / 'last.pt'} exists; pass --resume or another --out")
 
+    if args.resume:  # the checkpoint's own layout wins over the (possibly changed) name
+        import torch
+
+        ck_cfg = torch.load(out / "last.pt", map_location="cpu", weights_only=False)["config"]
+        ck_cfg = get_config(ck_cfg)
+        if ck_cfg.name != cfg.name:
+            raise InputError(
+                f"train: {out / 'last.pt'} holds {ck_cfg.name}, not --config {cfg.name}"
+            )
+        cfg = ck_cfg
+
     from ride_vo.ride.train.data import Preprocess, load_source, parse_source, split_holdout
     from ride_vo.ride.train.trainer import TrainConfig, Trainer
 
@@ -107,7 +118,7 @@ def main(args: argparse.Namespace) -> int:
         described.append(f"{spec}: {len(tr)} train + {len(va)} validation frames, box {src.box}")
         log.info("data %s", described[-1])
     tc = TrainConfig(
-        model=cfg.name,
+        model=cfg.name if get_config(cfg.name) == cfg else cfg.to_dict(),
         iterations=args.iterations,
         crop=args.crop_size,
         batch=args.batch,
@@ -128,7 +139,10 @@ def main(args: argparse.Namespace) -> int:
     )
     trainer = Trainer(tc, train_src, val_src, out, device=args.device, data_description=described)
     if args.resume:
-        trainer.load(out / "last.pt")
+        try:
+            trainer.load(out / "last.pt")
+        except (ValueError, KeyError, RuntimeError) as exc:
+            raise InputError(f"train: cannot resume from {out / 'last.pt'}: {exc}") from None
         log.info("resumed at iteration %d", trainer.iteration)
     trainer.fit()
     if trainer.rank == 0:

@@ -56,7 +56,7 @@ VAL_FIELDS = [
 
 @dataclass
 class TrainConfig:
-    model: str = "ride-t"
+    model: str | dict = "ride-t"  # a configuration name or RideConfig.to_dict()
     iterations: int = 100_000
     crop: int = 182
     batch: int = 2
