@@ -32,6 +32,7 @@ class Observation:
 @dataclass
 class WindowConfig:
     pixel_sigma: float = 1.0
+    right_sigma: float = 1.0  # px, u_right (carries the stereo depth's error)
     huber_k: float = 1.345
     prior_rot_sigma_rad: float = 1e-4
     prior_trans_sigma_mm: float = 1e-3
@@ -120,7 +121,10 @@ def refine_window(
         huber, gtsam.noiseModel.Isotropic.Sigma(2, cfg.pixel_sigma)
     )
     st_noise = gtsam.noiseModel.Robust.Create(
-        huber, gtsam.noiseModel.Isotropic.Sigma(3, cfg.pixel_sigma)
+        huber,
+        gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([cfg.pixel_sigma, cfg.right_sigma, cfg.pixel_sigma])
+        ),
     )
 
     graph = gtsam.NonlinearFactorGraph()

@@ -89,7 +89,9 @@ class TrackerConfig:
     window_keyframes: int = 5
     ba_iterations: int = 10
     ba_max_landmarks: int = 400
+    ba_update_points: bool = False  # True: keyframe 3D points for PnP follow the refined landmarks
     pixel_sigma: float = 1.0
+    stereo_sigma: float = 4.0  # px on the right-image coordinate (carries the SGBM depth error)
     # outputs
     record: bool = True
     record_every: int = 1  # log images every N frames
@@ -548,7 +550,9 @@ class Tracker:
             obs,
             fixed=[win[0].id],
             cfg=WindowConfig(
-                pixel_sigma=self.cfg.pixel_sigma, max_iterations=self.cfg.ba_iterations
+                pixel_sigma=self.cfg.pixel_sigma,
+                right_sigma=self.cfg.stereo_sigma,
+                max_iterations=self.cfg.ba_iterations,
             ),
         )
         if res.ok:
@@ -556,7 +560,7 @@ class Tracker:
                 k.T_wc = res.poses[k.id]
             self.landmarks.update(res.points)
             # keyframe 3D points follow the refined landmarks
-            for k in win:
+            for k in win if self.cfg.ba_update_points else []:
                 sel = k.landmark >= 0
                 if sel.any():
                     Xw = np.array([self.landmarks[int(j)] for j in k.landmark[sel]])
