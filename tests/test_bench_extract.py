@@ -75,6 +75,8 @@ def test_bench_extract_tiny_end_to_end(tmp_path, capsys):
     # exact 90/180-degree equivariance: even random weights match rotated copies well
     assert mm["fp32"]["mma"] > 0.8 and mm["fp32"]["pairs"] == 2
     assert "ride-tiny 96x96" in res["targets"]
+    assert {lt["size"] for lt in res["layout_tail"]} == {"96x96", "64x64"}
+    assert all(lt["dense_tail_ms"] > 0 and lt["raw_sparse_ms"] > 0 for lt in res["layout_tail"])
     assert "| ride-tiny | 96x96 | onnxruntime int8 |" in (tmp_path / "b.md").read_text()
 
 

@@ -295,6 +295,64 @@ def rotated_pair_mma(
     return out
 
 
+def layout_tail_cost(
+    config: str,
+    size: tuple[int, int],
+    work: Path,
+    threads: int,
+    keypoints: int = 10000,
+    reps: int = 20,
+) -> dict[str, Any]:
+    """What each output layout adds after the shared network, timed in isolation (short,
+    repeated operations, best of ``reps``: robust to a loaded machine, unlike the
+    whole-network timings). "dense": orientation argmax + group alignment + L2
+    normalisation of every map pixel in onnxruntime (the dense graph's tail); "raw": reading
+    ``keypoints`` pixels' fields and aligning/normalising them in numpy (``align_sparse``)."""
+    import torch
+
+    from ride_vo.features.ride import align_sparse, make_session
+    from ride_vo.ride.export import _ExportWrapper
+    from ride_vo.ride.network import get_config
+
+    cfg = get_config(config)
+    G, C, b = cfg.group_order, cfg.desc_fields, cfg.border
+    H, W = size[1] - 2 * b, size[0] - 2 * b
+    wrapper = _ExportWrapper(torch.nn.Identity(), cfg, "dense")
+
+    class Tail(torch.nn.Module):
+        def forward(self, logits, raw):
+            return wrapper.heads(logits, raw)
+
+    logits = torch.randn(1, 1, H, W)
+    raw = torch.randn(1, C, G, H, W)
+    path = work / f"{config}_tail.onnx"
+    with torch.no_grad():
+        torch.onnx.export(
+            Tail(),
+            (logits, raw),
+            str(path),
+            input_names=["logits", "raw"],
+            opset_version=17,
+            dynamo=False,
+            external_data=False,
+        )
+    sess = make_session(path, threads)
+    feeds = {"logits": logits.numpy(), "raw": raw.numpy()}
+    dense = min(time_call(partial(sess.run, None, feeds), reps, warmup=2))
+    flat = raw.numpy()[0].reshape(C * G, H, W)
+    rng = np.random.default_rng(0)
+    rows, cols = rng.integers(0, H, keypoints), rng.integers(0, W, keypoints)
+    sparse = min(time_call(lambda: align_sparse(flat[:, rows, cols].T, G), reps, warmup=2))
+    return {
+        "config": config,
+        "size": f"{size[0]}x{size[1]}",
+        "dense_tail_ms": 1e3 * dense,
+        "raw_sparse_ms": 1e3 * sparse,
+        "keypoints": keypoints,
+        "descriptor_dim": C * G,
+    }
+
+
 # ---- the benchmark ------------------------------------------------------------------------
 
 
@@ -495,6 +553,13 @@ def run_benchmark(
                         macs,
                         note="RideExtractor call: preprocess + network + top-10000 + alignment",
                     )
+                if extras and torch is not None:
+                    lt = layout_tail_cost(cfg_name, size, work, threads)
+                    result.setdefault("layout_tail", []).append(lt)
+                    log(
+                        f"{cfg_name:8} {lt['size']:>8} layout tails: dense {lt['dense_tail_ms']:.1f} ms, "
+                        f"raw + numpy at {lt['keypoints']} keypoints {lt['raw_sparse_ms']:.1f} ms"
+                    )
                 if torch is not None and not args.no_torch:
                     xt = torch.from_numpy(x)
                     with torch.inference_mode():
@@ -608,6 +673,16 @@ def markdown_table(result: dict) -> str:
             lines.append(
                 f"| {c} | {m['weights']} | {m['fp32']['mma']:.3f} | {m['int8']['mma']:.3f} | "
                 f"{m['cost']:+.3f} | {m['setup']} |"
+            )
+    if result.get("layout_tail"):
+        lines += [
+            "",
+            "| config | size | dense tail in onnxruntime (ms) | raw + numpy at 10000 keypoints (ms) |",
+            "|---|---|---:|---:|",
+        ]
+        for lt in result["layout_tail"]:
+            lines.append(
+                f"| {lt['config']} | {lt['size']} | {lt['dense_tail_ms']:.1f} | {lt['raw_sparse_ms']:.1f} |"
             )
     lines += [
         "",

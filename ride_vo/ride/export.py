@@ -173,6 +173,10 @@ class _ExportWrapper(nn.Module):
 
     def forward(self, x: torch.Tensor):
         logits, raw = self.plain(x)
+        return self.heads(logits, raw)
+
+    def heads(self, logits: torch.Tensor, raw: torch.Tensor):
+        """The graph's tail: (logits [B,1,H,W], raw [B,C_D,G,H,W]) -> the layout's outputs."""
         score = torch.sigmoid(logits)
         B, _, _, H, W = raw.shape
         C = self.config.desc_fields
