@@ -161,3 +161,17 @@ def test_keyframe_pairs_sample_by_point_cloud_overlap():
         assert np.allclose(p.t, [-1.5 * (j - i), 0, 0]) and np.allclose(p.R, np.eye(3))
         assert p.image0.shape == (48, 64)
     assert {p.meta["frames"][0] for p in pairs} <= {0, 10, 20}
+
+
+def test_stereo_pairs_on_scared_d9_recover_the_calibration(scared_d9):
+    """Two real stereo frames: SIFT + ratio test finds the rig's pose within a degree."""
+    from ride_vo.datasets.base import Frame
+    from ride_vo.eval.data import open_eval_sequence
+    from ride_vo.eval.methods import parse_methods
+
+    seq = open_eval_sequence(scared_d9)
+    frames = [Frame(n, 0.0, seq.left(n), seq.right(n)) for n in (101, 150)]
+    pairs = P.stereo_pairs(frames, seq.calibration)
+    res = P.pose_benchmark(pairs, parse_methods(["sift:ratio"], max_keypoints=2000))
+    errs = [p["error_deg"] for p in res["sift:ratio"]["pairs"]]
+    assert len(errs) == 2 and max(errs) < 1.0
