@@ -51,7 +51,7 @@ class TrackerConfig:
     # features
     features: str = "auto"  # auto: ride-t if model/ride-t.onnx exists, else sift
     max_keypoints: int = 2000
-    input_size: int | None = None  # longest side for the extractor; None: auto (400 learned)
+    input_size: int | None = None  # longest side for the extractor; None: auto (320 learned)
     matcher: str = "auto"  # mnn | ratio | dual_softmax | auto (learned: dual_softmax, else ratio)
     ratio: float = 0.85
     dual_softmax_threshold: float = 0.5
@@ -228,7 +228,7 @@ def resolve_features(cfg: TrackerConfig) -> tuple[str, int | None, str]:
             note = f"auto: {default_model_path('ride-t')} not found, fell back to sift"
     size = cfg.input_size
     if size is None and name in ("ride", "ride-t", "ride-l", "silk"):
-        size = 400
+        size = 320  # ride-t at 320 px: ~1.8 s/frame on the 2-core CPU (400 px: ~3.6 s)
     return name, size, note
 
 
