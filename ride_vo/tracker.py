@@ -136,8 +136,12 @@ def load_config(path: str | Path) -> TrackerConfig:
     text = p.read_text()
     try:
         if p.suffix.lower() in (".yaml", ".yml"):
-            import yaml  # type: ignore[import-untyped]
-
+            try:
+                import yaml  # type: ignore[import-untyped]
+            except ImportError:
+                raise InputError(
+                    f"{p}: YAML configs need PyYAML; write the config as JSON"
+                ) from None
             d = yaml.safe_load(text) or {}
         else:
             import json

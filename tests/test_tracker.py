@@ -196,3 +196,17 @@ def test_dataset_depth_is_used_when_present(tmp_path):
     assert s["depth"]["dense_coverage_mean"] > 0.99
     assert s["depth"]["keypoints_with_depth_mean"] > 0.9
     assert s["accuracy"]["ate_se3_rmse_mm"] < 0.03  # measured 0.007 mm (SGBM: ~0.05 mm)
+
+
+def test_yaml_config_and_monocular_sequence_is_a_clear_error(tmp_path):
+    pytest.importorskip("yaml")
+    f = tmp_path / "c.yaml"
+    f.write_text("preset: accurate\nmin_inliers: 25\n")
+    c = load_config(f)
+    assert c.min_inliers == 25 and c.window_keyframes == PRESETS["accurate"]["window_keyframes"]
+    root, _ = make_sequence(tmp_path / "seq", n_frames=2)
+    seq = open_sequence(root)
+    seq.calibration.K_right = None  # as a monocular reader would give
+    seq.rectification.is_stereo = False
+    with pytest.raises(InputError, match="stereo"):
+        track(seq, TrackerConfig(features="orb", record=False), tmp_path / "out")
