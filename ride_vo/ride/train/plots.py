@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import math
 from pathlib import Path
 
 
@@ -36,6 +37,8 @@ def plot_curves(folder: str | Path, out: str | Path | None = None) -> Path:
             ax.plot(tr["iteration"], tr[key], lw=0.8, alpha=0.7, label="train")
         if va.get(key):
             ax.plot(va["iteration"], va[key], "o-", ms=3, label="validation")
+        if key == "orientation":  # a uniform histogram's entropy / G: log(8) / 8
+            ax.axhline(math.log(8) / 8, ls="--", lw=0.8, color="gray", label="uniform")
         ax.set_title(f"L_{key[0].upper()} ({key})")
         ax.set_xlabel("iteration")
         ax.legend()
