@@ -86,9 +86,9 @@ class TrackerConfig:
     blur_min_laplacian_var: float = 2.0
     # refinement
     refine: bool = True
-    window_keyframes: int = 5
+    window_keyframes: int = 8
     ba_iterations: int = 10
-    ba_max_landmarks: int = 400
+    ba_max_landmarks: int = 800
     ba_update_points: bool = False  # True: keyframe 3D points for PnP follow the refined landmarks
     pixel_sigma: float = 1.0
     stereo_sigma: float = 4.0  # px on the right-image coordinate (carries the SGBM depth error)
@@ -115,7 +115,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # more points and a longer window
     "accurate": {
         "max_keypoints": 4000,
-        "window_keyframes": 8,
+        "window_keyframes": 12,
         "ba_iterations": 20,
         "ransac_max_iters": 3000,
     },
