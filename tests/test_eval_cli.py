@@ -263,3 +263,26 @@ def test_method_lists_and_missing_model_message(tmp_path, monkeypatch, capsys):
     assert rc != 0
     err = capsys.readouterr().err
     assert "ride-t.onnx" in err and "Traceback" not in err
+
+
+def test_matcher_options_reach_the_matcher():
+    """Dual-softmax at t = 0.1 on unit cosines cannot pass 0.9 with 2000 candidates, even
+    for identical descriptors; t = 0.05 can (the option must reach ride_vo.matching)."""
+    from ride_vo.eval.methods import Method
+    from ride_vo.features.base import Features
+
+    rng = np.random.default_rng(0)
+    d = rng.standard_normal((2000, 64)).astype(np.float32)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    f = Features(
+        np.zeros((2000, 2), np.float32),
+        np.ones(2000, np.float32),
+        d,
+        np.full(2000, np.nan, np.float32),
+        (10, 10),
+    )
+    m = Method("sift", "dual_softmax")
+    assert len(m.match(f, f)) == 0
+    m.match_options = {"dual_softmax": {"temperature": 0.05}}
+    idx = m.match(f, f)
+    assert len(idx) == 2000 and (idx[:, 0] == idx[:, 1]).all()

@@ -48,6 +48,11 @@ def _methods_args(p: argparse.ArgumentParser, features: list[str], matchers: lis
     p.add_argument(
         "--max-keypoints", type=int, default=10000, help="top-k keypoints (default 10000)"
     )
+    p.add_argument("--ratio", type=float, help="ratio-test threshold (default 0.8)")
+    p.add_argument(
+        "--ds-temperature", type=float, help="dual-softmax temperature on cosines (default 0.1)"
+    )
+    p.add_argument("--ds-threshold", type=float, help="dual-softmax probability threshold (0.9)")
     p.add_argument("-o", "--out", help="output folder (default runs/eval/<action>/)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
@@ -121,8 +126,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--synthetic-kind",
         choices=["render", "warp"],
         default="render",
-        help="render: breathing tissue from ride_vo.synth (3D, camera moves, labelled frames "
-        "only); warp: a textured image under a smooth 2D deformation (all frames)",
+        help="render: breathing tissue from ride_vo.synth (3D, slowly drifting camera, "
+        "labelled frames only); warp: a textured image under a smooth 2D deformation",
     )
     _methods_args(p, ["sift", "orb"], ["mnn"])
 
@@ -181,9 +186,33 @@ def _methods(args):
     ms = expand_methods(
         args.features, args.matchers, args.sift_ratio, max_keypoints=args.max_keypoints
     )
+    mo: dict = {"ratio": {}, "dual_softmax": {}}
+    if args.ratio is not None:
+        if not 0 < args.ratio <= 1:
+            raise InputError(f"--ratio {args.ratio}: must be in (0, 1]")
+        mo["ratio"]["ratio"] = args.ratio
+    if args.ds_temperature is not None:
+        if args.ds_temperature <= 0:
+            raise InputError(f"--ds-temperature {args.ds_temperature}: must be positive")
+        mo["dual_softmax"]["temperature"] = args.ds_temperature
+    if args.ds_threshold is not None:
+        mo["dual_softmax"]["threshold"] = args.ds_threshold
+    for m in ms:
+        m.match_options = mo
     for m in ms:  # fail early and clearly (missing model file, unknown name)
         m.extractor()
     return ms
+
+
+def _match_desc(args) -> str:
+    """The matcher settings in force, for the report header."""
+    r = args.ratio if args.ratio is not None else 0.8
+    t = args.ds_temperature if args.ds_temperature is not None else 0.1
+    th = args.ds_threshold if args.ds_threshold is not None else 0.9
+    return (
+        f"keypoints: top {args.max_keypoints}; matching: MNN, ratio test {r:g}, "
+        f"dual-softmax temperature {t:g} threshold {th:g}"
+    )
 
 
 def _bar(total: int, quiet: bool, desc: str):
@@ -239,6 +268,7 @@ def _rotation(args, out: Path) -> str:
     md = _header(
         "Matching under in-plane rotation (MMA)",
         [
+            _match_desc(args),
             f"{len(images)} source images x {len(angles)} angles (0..{angles[-1]:g} deg)",
             "images: " + ", ".join(n for n, _ in images),
         ],
@@ -335,6 +365,7 @@ def _pose(args, out: Path) -> str:
     md = _header(
         f"Relative pose ({args.pairs} pairs)",
         [
+            _match_desc(args),
             f"data: {', '.join(args.data)}, {len(nums)} frames"
             + (f" ({nums[0]}..{nums[-1]})" if nums else ""),
             f"truth: {truth}",
@@ -476,6 +507,7 @@ def _tracking(args, out: Path) -> str:
     md = _header(
         "Tissue tracking (SuPeR protocol)",
         [
+            _match_desc(args),
             f"data: {data}" + (" (generated deforming sequence)" if args.synthetic else ""),
             f"{len(labels)} labelled frames, reference {next(iter(labels))}, "
             f"{len(next(iter(labels.values())))} points",

@@ -25,6 +25,7 @@ class Method:
     name: str
     matcher: str = "mnn"
     options: dict[str, Any] = field(default_factory=dict)
+    match_options: dict[str, Any] = field(default_factory=dict)
     _extractor: Any = field(default=None, repr=False)
 
     @property
@@ -43,7 +44,7 @@ class Method:
 
     def match(self, f0: Features, f1: Features) -> np.ndarray:
         """(M, 2) int indices into f0 / f1."""
-        return match_features(f0, f1, self.matcher)
+        return match_features(f0, f1, self.matcher, **self.match_options.get(self.matcher, {}))
 
 
 def parse_methods(specs: list[str], default_matcher: str = "mnn", **options: Any) -> list[Method]:
@@ -87,12 +88,12 @@ def expand_methods(
 # ---- matching ---------------------------------------------------------------------------
 
 
-def match_features(f0: Features, f1: Features, matcher: str = "mnn") -> np.ndarray:
+def match_features(f0: Features, f1: Features, matcher: str = "mnn", **options: Any) -> np.ndarray:
     """Match two feature sets with :func:`ride_vo.matching.match` -> (M, 2) int64 index
     pairs (i into f0, j into f1). Its defaults are the paper's: ratio 0.8; dual-softmax
-    temperature 0.1, threshold 0.9."""
+    temperature 0.1, threshold 0.9; ``options`` override them (e.g. ``temperature``)."""
     from ride_vo.matching import match
 
     if len(f0) == 0 or len(f1) == 0:
         return np.zeros((0, 2), np.int64)
-    return np.asarray(match(f0, f1, method=matcher), np.int64).reshape(-1, 2)
+    return np.asarray(match(f0, f1, method=matcher, **options), np.int64).reshape(-1, 2)
