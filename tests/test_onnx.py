@@ -198,3 +198,26 @@ def test_extractor_orientation_convention_under_rot90(tiny):
     assert ok.mean() > 0.9
     cos = (f0.descriptors[same][ok] * f1.descriptors[j[same]][ok]).sum(1)
     assert cos.min() > 0.999
+
+
+def test_extractor_on_upright_silk_model(tmp_path):
+    pytest.importorskip("torch")
+    pytest.importorskip("e2cnn")
+    pytest.importorskip("onnx")
+    import torch
+
+    from ride_vo.ride.export import export_random
+    from ride_vo.ride.network import dense_outputs, random_model
+
+    path = export_random("silk-tiny", tmp_path / "silk.onnx")
+    img = np.random.default_rng(4).integers(0, 256, (50, 60), dtype=np.uint8)
+    f = RideExtractor(path, max_keypoints=25)(img)
+    assert len(f) == 25 and f.descriptors.shape == (25, 16)
+    assert np.all(np.isnan(f.orientations))
+    x = torch.from_numpy(img.astype(np.float32) / 255.0)[None, None]
+    with torch.no_grad():
+        s, _, d = dense_outputs(random_model("silk-tiny"), x)
+    c = np.round(f.keypoints[:, 0]).astype(int) - 9  # SiLK's border is 9 px
+    r = np.round(f.keypoints[:, 1]).astype(int) - 9
+    assert np.abs(f.scores - s[0, 0].numpy()[r, c]).max() < 1e-5
+    assert np.abs(f.descriptors - d[0].numpy()[:, r, c].T).max() < 1e-4
