@@ -175,3 +175,34 @@ def test_stereo_pairs_on_scared_d9_recover_the_calibration(scared_d9):
     res = P.pose_benchmark(pairs, parse_methods(["sift:ratio"], max_keypoints=2000))
     errs = [p["error_deg"] for p in res["sift:ratio"]["pairs"]]
     assert len(errs) == 2 and max(errs) < 1.0
+
+
+def test_keyframe_pairs_through_a_generated_scared_keyframe(tmp_path):
+    """The paper's sampling on a SCARED keyframe written by ride_vo.synth: pairs are found
+    and their truth equals the renderer's exact relative poses (pose direction included)."""
+    from ride_vo.datasets import open_sequence
+    from ride_vo.synth import Scene, SynthConfig
+    from ride_vo.synth.write import write_sequence
+
+    cfg = SynthConfig(frames=12, size=(96, 80), seed=3, motion="gentle")
+    scene = Scene(cfg)
+    folder = write_sequence(cfg, tmp_path, "scared", scene=scene)
+    seq = open_sequence(folder)
+    c = seq.calibration
+    pairs = P.keyframe_pairs(
+        lambda i: seq[i],
+        len(seq),
+        c.K_left,
+        c.D_left,
+        every=4,
+        size=None,
+        step_px=4,
+        lo=0.3,
+        hi=0.99,
+    )
+    assert pairs
+    T = scene.T_wc
+    for p in pairs:
+        i, j = p.meta["frames"]
+        R, t = P.relative_from_poses(T[i], T[j])
+        assert np.allclose(p.R, R, atol=1e-6) and np.allclose(p.t, t, atol=1e-4)
