@@ -52,7 +52,7 @@ class TrackerConfig:
     features: str = "auto"  # auto: ride-t if model/ride-t.onnx exists, else sift
     max_keypoints: int = 2000
     input_size: int | None = None  # longest side for the extractor; None: auto (320 learned)
-    matcher: str = "auto"  # mnn | ratio | dual_softmax | auto (learned: dual_softmax, else ratio)
+    matcher: str = "auto"  # mnn | ratio | dual_softmax | auto (learned: mnn, else ratio)
     ratio: float = 0.85
     dual_softmax_threshold: float = 0.5
     gms: bool = False
@@ -240,7 +240,8 @@ def _matcher_for(cfg: TrackerConfig, name: str) -> tuple[str, dict[str, Any]]:
     m = cfg.matcher
     learned = name in ("ride", "ride-t", "ride-l", "silk")
     if m == "auto":
-        m = "dual_softmax" if learned else "ratio"
+        # measured: dual-softmax (temperature 0.1) keeps no ride-t match at 0.1-0.5, MNN keeps ~1000
+        m = "mnn" if learned else "ratio"
     if m == "ratio":
         return m, {"ratio": cfg.ratio, "mutual": True}
     if m == "dual_softmax":
