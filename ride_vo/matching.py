@@ -33,6 +33,10 @@ __all__ = ["METHODS", "gms_filter", "match", "match_dual_softmax", "match_mnn", 
 # ----------------------------------------------------------------------------- helpers
 
 
+# SiLK's descriptor scale factor: its matcher sees 1.41 x the unit descriptors.
+SILK_DESCRIPTOR_SCALE = 1.41
+
+
 def _descriptors(f: Features | np.ndarray) -> np.ndarray:
     d = f.descriptors if isinstance(f, Features) else np.asarray(f)
     if d.ndim != 2:
@@ -225,10 +229,15 @@ def match_dual_softmax(
     threshold: float = 0.9,
     return_scores: bool = False,
     block_elements: int | None = None,
+    descriptor_scale: float = SILK_DESCRIPTOR_SCALE,
 ) -> Any:
     """Dual-softmax (SiLK, RIDE: temperature 0.1, threshold 0.9).
 
-    S = cosine similarity, P = softmax_rows(S / t) * softmax_cols(S / t); keep (i, j) when
+    S = descriptor_scale**2 * cosine similarity: SiLK (whose matcher RIDE uses) multiplies
+    its L2-normalised descriptors by 1.41 before matching, so its temperature 0.1 acts on
+    about 2 x cosine. With plain cosines (``descriptor_scale=1``) and 10,000 keypoints no
+    pair can reach P > 0.9 (the row softmax alone spreads e^10 against 10^4 others).
+    P = softmax_rows(S / t) * softmax_cols(S / t); keep (i, j) when
     j = argmax_j P[i], i = argmax_i P[:, j] and P[i, j] > threshold. Two blockwise passes:
     the first gives the row and column log-sum-exps, the second
     log P = 2 S / t - lse_row[i] - lse_col[j] and its row / column argmax. Scores: P of the kept pairs.
@@ -239,7 +248,9 @@ def match_dual_softmax(
     n0, n1 = metric.shape
     if n0 == 0 or n1 == 0:
         return _empty(return_scores)
-    inv_t = 1.0 / float(temperature)
+    if descriptor_scale <= 0:
+        raise ValueError(f"descriptor_scale must be > 0, got {descriptor_scale}")
+    inv_t = float(descriptor_scale) ** 2 / float(temperature)
     blocks = list(_blocks(n0, n1, block_elements))
     lse_row, lse_col = _dual_softmax_lse(metric, blocks, inv_t)
     row_arg = np.empty(n0, np.int64)

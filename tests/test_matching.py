@@ -61,10 +61,14 @@ def test_noisy_permutation_float_with_distractors() -> None:
         m = match(d0, d1, method, **opts)
         assert len(m) == n, method
         np.testing.assert_array_equal(m[:, 1], np.argsort(perm))
-    # at the paper's threshold 0.9 dual-softmax keeps fewer, all of them right
-    m = match(d0, d1, "dual_softmax")
+    # at the paper's threshold 0.9 on plain cosines dual-softmax keeps fewer, all right;
+    # with SiLK's descriptor scale (the default) it keeps every true pair and no extra
+    m = match(d0, d1, "dual_softmax", descriptor_scale=1.0)
     assert 0 < len(m) < n
     np.testing.assert_array_equal(m[:, 1], np.argsort(perm)[m[:, 0]])
+    m = match(d0, d1, "dual_softmax")
+    assert len(m) == n
+    np.testing.assert_array_equal(m[:, 1], np.argsort(perm))
 
 
 def test_mnn_rejects_non_mutual() -> None:
@@ -127,22 +131,39 @@ def test_dual_softmax_threshold() -> None:
     for c in (0.9, 0.5):
         d = np.array([[1.0, 0.0], [c, np.sqrt(1 - c * c)]], np.float32)
         p = (1.0 / (1.0 + np.exp((c - 1.0) / 0.1))) ** 2
-        m, s = match(d, d, "dual_softmax", return_scores=True)
+        m, s = match(d, d, "dual_softmax", return_scores=True, descriptor_scale=1.0)
         if p > 0.9:
             np.testing.assert_array_equal(m, [[0, 0], [1, 1]])
             np.testing.assert_allclose(s, [p, p], rtol=1e-5)
         else:
             assert len(m) == 0
-        m, s = match(d, d, "dual_softmax", threshold=0.0, return_scores=True)
+        m, s = match(d, d, "dual_softmax", threshold=0.0, return_scores=True, descriptor_scale=1.0)
         np.testing.assert_allclose(s, [p, p], rtol=1e-5)
     # c = 0.9: P = 0.071 (rejected at 0.9), c = 0.5: P = 0.987 (kept)
     d = np.array([[1.0, 0.0], [0.5, np.sqrt(0.75)]], np.float32)
-    assert len(match(d, d, "dual_softmax")) == 2
-    assert len(match(d, d, "dual_softmax", temperature=1.0)) == 0
+    assert len(match(d, d, "dual_softmax", descriptor_scale=1.0)) == 2
+    assert len(match(d, d, "dual_softmax", temperature=1.0, descriptor_scale=1.0)) == 0
+
+
+def test_dual_softmax_descriptor_scale_is_silk_convention() -> None:
+    # default S = 1.41^2 cos: the same as plain cosines at temperature 0.1 / 1.41^2
+    rng = np.random.default_rng(3)
+    d0 = random_float(3000, 64, seed=4)
+    d1 = unit(d0 + 0.02 * rng.standard_normal(d0.shape))
+    m, s = match(d0, d1, "dual_softmax", return_scores=True)
+    m2, s2 = match(
+        d0, d1, "dual_softmax", return_scores=True, temperature=0.1 / 1.41**2, descriptor_scale=1.0
+    )
+    np.testing.assert_array_equal(m, m2)
+    np.testing.assert_allclose(s, s2, rtol=1e-4)
+    # with SiLK's scale the paper's settings keep nearly every true pair of 3000 keypoints ...
+    assert len(m) > 2900 and np.all(m[:, 0] == m[:, 1])
+    # ... which plain cosines at temperature 0.1 cannot: P <= ~0.6 with this many rows
+    assert len(match(d0, d1, "dual_softmax", descriptor_scale=1.0)) < 100
 
 
 def dense_dual_softmax(d0: np.ndarray, d1: np.ndarray, t: float, thr: float) -> np.ndarray:
-    s = unit(d0) @ unit(d1).T / t
+    s = unit(d0) @ unit(d1).T * 1.41**2 / t  # SiLK's descriptor scale (the default)
     a = np.exp(s - s.max(1, keepdims=True))
     b = np.exp(s - s.max(0, keepdims=True))
     p = a / a.sum(1, keepdims=True) * (b / b.sum(0, keepdims=True))
