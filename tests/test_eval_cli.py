@@ -266,8 +266,8 @@ def test_method_lists_and_missing_model_message(tmp_path, monkeypatch, capsys):
 
 
 def test_matcher_options_reach_the_matcher():
-    """Dual-softmax at t = 0.1 on unit cosines cannot pass 0.9 with 2000 candidates, even
-    for identical descriptors; t = 0.05 can (the option must reach ride_vo.matching)."""
+    """Identical descriptors pass dual-softmax at the defaults; a hot temperature or plain
+    cosines (descriptor_scale=1) keep nothing: the options must reach ride_vo.matching."""
     from ride_vo.eval.methods import Method
     from ride_vo.features.base import Features
 
@@ -282,7 +282,9 @@ def test_matcher_options_reach_the_matcher():
         (10, 10),
     )
     m = Method("sift", "dual_softmax")
-    assert len(m.match(f, f)) == 0
-    m.match_options = {"dual_softmax": {"temperature": 0.05}}
-    idx = m.match(f, f)
+    idx = m.match(f, f)  # defaults: t = 0.1 on SiLK-scaled (1.41 x) descriptors
     assert len(idx) == 2000 and (idx[:, 0] == idx[:, 1]).all()
+    m.match_options = {"dual_softmax": {"temperature": 1.0}}
+    assert len(m.match(f, f)) == 0  # a hot softmax: nothing reaches P > 0.9
+    m.match_options = {"dual_softmax": {"temperature": 0.1, "descriptor_scale": 1.0}}
+    assert len(m.match(f, f)) == 0  # plain cosines at t = 0.1 cannot pass with 2000 rows
