@@ -5,6 +5,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash tools/install.sh
 export RIDE_VO_SHARED_DATA=${RIDE_VO_SHARED_DATA:-$(cd .. && pwd)/shared/data}
+.venv/bin/ruff check ride_vo tests tools
+.venv/bin/ruff format --check ride_vo tests tools
 set +e
 .venv/bin/python -m pytest -q "$@"
 rc=$?

@@ -50,7 +50,9 @@ def _methods_args(p: argparse.ArgumentParser, features: list[str], matchers: lis
     )
     p.add_argument("--ratio", type=float, help="ratio-test threshold (default 0.8)")
     p.add_argument(
-        "--ds-temperature", type=float, help="dual-softmax temperature on 1.41^2 x cosine, SiLK's scale (default 0.1)"
+        "--ds-temperature",
+        type=float,
+        help="dual-softmax temperature on 1.41^2 x cosine, SiLK's scale (default 0.1)",
     )
     p.add_argument("--ds-threshold", type=float, help="dual-softmax probability threshold (0.9)")
     p.add_argument("-o", "--out", help="output folder (default runs/eval/<action>/)")
