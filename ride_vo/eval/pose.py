@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 
 from ride_vo.eval.metrics import DEFAULT_AUC_THRESHOLDS, pose_auc, pose_error
+from ride_vo.eval.rotation import warp_on_background
 
 DEFAULT_GAPS = (1, 3, 6)
 DEFAULT_ROLLS = (0, 45, 90, 135, 180)
@@ -88,23 +89,7 @@ def roll_image(
     W, Hh = int(np.ceil(np.round(span[0], 6))), int(np.ceil(np.round(span[1], 6)))
     S = np.array([[1.0, 0, -lo[0] - 0.5], [0, 1.0, -lo[1] - 0.5], [0, 0, 1.0]])
     M = S @ A
-    warped = cv2.warpAffine(
-        und.astype(np.float32),
-        M[:2],
-        (W, Hh),
-        flags=cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_REPLICATE,
-    )
-    mask = cv2.warpAffine(
-        np.ones((h, w), np.float32),
-        M[:2],
-        (W, Hh),
-        flags=cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_CONSTANT,
-        borderValue=0.0,
-    )
-    bg = float(gray.mean())
-    out = np.clip(np.round(warped * mask + bg * (1 - mask)), 0, 255).astype(np.uint8)
+    out = warp_on_background(und, M, (W, Hh), float(gray.mean()))
     return out, S @ K, Rz
 
 

@@ -42,6 +42,31 @@ def rotation_homography(
     return A, (W, Hh)
 
 
+def warp_on_background(
+    image: np.ndarray, M: np.ndarray, size: tuple[int, int], background: float
+) -> np.ndarray:
+    """Warp ``image`` by the affine part of ``M`` onto a ``size`` (w, h) canvas; pixels the
+    image does not cover get the gray level ``background`` (blended at the edge)."""
+    h, w = image.shape[:2]
+    warped = cv2.warpAffine(
+        image.astype(np.float32),
+        M[:2],
+        size,
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
+    mask = cv2.warpAffine(
+        np.ones((h, w), np.float32),
+        M[:2],
+        size,
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0.0,
+    )
+    out = warped * mask + background * (1.0 - mask)
+    return np.clip(np.round(out), 0, 255).astype(np.uint8)
+
+
 def rotate_keep_scale(
     gray: np.ndarray, angle_deg: float, background: float | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -55,23 +80,7 @@ def rotate_keep_scale(
     h, w = gray.shape
     H, (W, Hh) = rotation_homography((w, h), angle_deg)
     bg = float(gray.mean()) if background is None else float(background)
-    warped = cv2.warpAffine(
-        gray.astype(np.float32),
-        H[:2],
-        (W, Hh),
-        flags=cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_REPLICATE,
-    )
-    mask = cv2.warpAffine(
-        np.ones((h, w), np.float32),
-        H[:2],
-        (W, Hh),
-        flags=cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_CONSTANT,
-        borderValue=0.0,
-    )
-    out = warped * mask + bg * (1.0 - mask)
-    return np.clip(np.round(out), 0, 255).astype(np.uint8), H
+    return warp_on_background(gray, H, (W, Hh), bg), H
 
 
 def rotation_benchmark(
