@@ -34,6 +34,7 @@ import numpy as np
 from ride_vo import geometry as geo
 from ride_vo import outputs
 from ride_vo.errors import InputError
+from ride_vo.features import LEARNED
 from ride_vo.features.base import Features
 
 log = logging.getLogger(__name__)
@@ -231,14 +232,14 @@ def resolve_features(cfg: TrackerConfig) -> tuple[str, int | None, str]:
             name = "sift"
             note = f"auto: {default_model_path('ride-t')} not found, fell back to sift"
     size = cfg.input_size
-    if size is None and name in ("ride", "ride-t", "ride-l", "silk"):
+    if size is None and name in LEARNED:
         size = 320  # ride-t at 320 px: ~1.8 s/frame on the 2-core CPU (400 px: ~3.6 s)
     return name, size, note
 
 
 def _matcher_for(cfg: TrackerConfig, name: str) -> tuple[str, dict[str, Any]]:
     m = cfg.matcher
-    learned = name in ("ride", "ride-t", "ride-l", "silk")
+    learned = name in LEARNED
     if m == "auto":
         # measured: dual-softmax (temperature 0.1) keeps no ride-t match at 0.1-0.5, MNN keeps ~1000
         m = "mnn" if learned else "ratio"

@@ -39,7 +39,7 @@ def rot90_ccw(points: np.ndarray, width: int) -> np.ndarray:
 
 
 def test_names_and_availability() -> None:
-    assert set(NAMES) == {"ride", "ride-l", "ride-t", "silk", "sift", "orb", "akaze"}
+    assert set(NAMES) == {"ride", "ride-l", "ride-t", "silk", "silk-t", "sift", "orb", "akaze"}
     info = {i.name: i for i in available_extractors()}
     assert set(info) == set(NAMES)
     for name in CLASSICAL_NAMES:

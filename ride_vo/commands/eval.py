@@ -31,7 +31,7 @@ def _methods_args(p: argparse.ArgumentParser, features: list[str], matchers: lis
         nargs="+",
         default=features,
         metavar="NAME",
-        help="extractors (sift orb akaze ride ride-l ride-t silk), or NAME:MATCHER; "
+        help="extractors (sift orb akaze ride ride-l ride-t silk silk-t), or NAME:MATCHER; "
         f"default: {' '.join(features)}",
     )
     p.add_argument(

@@ -20,7 +20,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("-o", "--out", help="output folder (default: runs/<sequence-name>/)")
     p.add_argument(
-        "--features", help="extractor: ride-t, ride, ride-l, silk, sift, orb, akaze (default: auto)"
+        "--features",
+        help="extractor: ride-t, ride, ride-l, silk, silk-t, sift, orb, akaze (default: auto)",
     )
     p.add_argument("--frames", help="START:END, 0-based, END exclusive (default: all)")
     p.add_argument("--config", help="JSON/YAML file of tracker settings (may name a 'preset')")

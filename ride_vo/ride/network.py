@@ -64,6 +64,8 @@ CONFIGS: dict[str, RideConfig] = {
     "ride-t": RideConfig("ride-t", (4, 4, 8, 8), 7, 8),
     # SiLK-dagger baseline: plain 3x3 convs, channels as SiLK's VGG-np-4
     "silk": RideConfig("silk", (64, 64, 128, 128), 128, 128, 1, 3, False),
+    # the upright counterpart of ride-t for CPU: ride-t's channels (fields x 8), 64-d
+    "silk-t": RideConfig("silk-t", (32, 32, 64, 64), 56, 64, 1, 3, False),
     # a very small network for tests
     "ride-tiny": RideConfig("ride-tiny", (1, 1, 2, 2), 2, 2),
     "silk-tiny": RideConfig("silk-tiny", (8, 8, 16, 16), 16, 16, 1, 3, False),
