@@ -86,6 +86,42 @@ def test_resume_gives_the_same_next_loss(tmp_path: Path):
             assert g[k] == pytest.approx(e[k], rel=1e-6, abs=1e-7), k
 
 
+def test_resume_with_other_data_restarts_the_best(tmp_path: Path):
+    src = sources()
+    tc = tiny_config(val_every=2, val_pairs=1, val_topk=50)
+    a = Trainer(tc, src, src, tmp_path, data_description=["old"])
+    a.fit(2)
+    assert a.best is not None
+    a.save("last.pt")
+    same = Trainer(tc, src, src, tmp_path, data_description=["old"])
+    same.load(tmp_path / "last.pt")
+    assert same.best == a.best and same.data_history == []
+    b = Trainer(tc, src, src, tmp_path, data_description=["old", "renders"])
+    b.load(tmp_path / "last.pt")
+    assert b.iteration == 2 and b.best is None
+    assert b.data_history == [{"until_iteration": 2, "data": ["old"]}]
+    b.save("last.pt")
+    ck = torch.load(tmp_path / "last.pt", weights_only=False)
+    assert ck["data_history"] == b.data_history and ck["data"] == ["old", "renders"]
+
+
+def test_interrupt_saves_the_last_checkpoint(tmp_path: Path):
+    t = Trainer(tiny_config(), sources(), [], tmp_path)
+    real_step, calls = t.step, []
+
+    def step():
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real_step()
+
+    t.step = step
+    with pytest.raises(KeyboardInterrupt):
+        t.fit(10)
+    ck = torch.load(tmp_path / "last.pt", weights_only=False)
+    assert ck["iteration"] == 2
+
+
 def test_fit_writes_logs_validation_and_checkpoints(tmp_path: Path):
     src = sources()
     tc = tiny_config(val_every=2, val_pairs=1, log_every=1, val_topk=50)

@@ -144,7 +144,16 @@ def main(args: argparse.Namespace) -> int:
         except (ValueError, KeyError, RuntimeError) as exc:
             raise InputError(f"train: cannot resume from {out / 'last.pt'}: {exc}") from None
         log.info("resumed at iteration %d", trainer.iteration)
-    trainer.fit()
+    import signal
+
+    def _term(signum, frame):  # `kill PID`: stop like Ctrl-C, saving last.pt first
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, _term)
+    try:
+        trainer.fit()
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     if trainer.rank == 0:
         path = trainer.save("last.pt")
         print(f"done: {trainer.iteration} iterations, {trainer.elapsed / 3600:.2f} h; {path}")

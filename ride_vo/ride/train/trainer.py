@@ -345,6 +345,7 @@ class Trainer:
         self.best: tuple[float, float] | None = None  # larger is better (see _score)
         self.elapsed = 0.0
         self.data_description = data_description or []
+        self.data_history: list[dict] = []  # earlier data of a resumed run, oldest first
 
     # -- autocast
     def _autocast(self):
@@ -366,6 +367,7 @@ class Trainer:
             "torch_rng": torch.get_rng_state(),
             "train_config": asdict(self.tc),
             "data": self.data_description,
+            "data_history": self.data_history,
         }
 
     def save(self, name: str = "last.pt") -> Path:
@@ -390,6 +392,18 @@ class Trainer:
         self.best = tuple(ck["best"]) if ck.get("best") is not None else None
         if ck.get("best_by", "mma") != self.tc.best_by:
             self.best = None  # another criterion: the next validation writes best.pt
+        old_data = list(ck.get("data") or [])
+        if old_data and self.data_description and old_data != list(self.data_description):
+            # new training data (e.g. renders added mid-run): other validation pairs, so the
+            # old best is not comparable; keep the history, restart the best from here
+            self.best = None
+            self.data_history = list(ck.get("data_history") or []) + [
+                {"until_iteration": int(ck["iteration"]), "data": old_data}
+            ]
+            log.info("resume with other data: best checkpoint restarts at iteration %d",
+                     int(ck["iteration"]))  # fmt: skip
+        else:
+            self.data_history = list(ck.get("data_history") or [])
         self.elapsed = float(ck.get("elapsed_s", 0.0))
         if ck.get("torch_rng") is not None:
             torch.set_rng_state(ck["torch_rng"].cpu())
@@ -446,6 +460,7 @@ class Trainer:
                         "train": asdict(tc),
                         "network": self.cfg.to_dict(),
                         "data": self.data_description,
+                        "data_history": self.data_history,
                     },
                     indent=2,
                 )  # fmt: skip
@@ -459,6 +474,21 @@ class Trainer:
                 total=total, initial=self.iteration, dynamic_ncols=tty,
                 mininterval=1.0 if tty else 60.0, desc=f"train {self.cfg.name}",
             )  # fmt: skip
+        try:
+            self._loop(total, bar)
+        except KeyboardInterrupt:  # Ctrl-C or SIGTERM (ride-vo train): keep what was done
+            if main:
+                self.save("last.pt")
+                log.warning("interrupted: saved %s at iteration %d (resume with --resume)",
+                            self.out / "last.pt", self.iteration)  # fmt: skip
+            raise
+        finally:
+            if bar is not None:
+                bar.close()
+
+    def _loop(self, total: int, bar) -> None:
+        tc = self.tc
+        main = self.rank == 0
         acc: dict[str, list[float]] = {}
         last_ck = time.monotonic()
         t_log = time.monotonic()
@@ -517,8 +547,6 @@ class Trainer:
             ):
                 self.save("last.pt")
                 last_ck = time.monotonic()
-        if bar is not None:
-            bar.close()
 
 
 def fixed_batch_losses(model, batch: Batch, tc: TrainConfig) -> dict[str, float]:
