@@ -92,3 +92,28 @@ def test_bench_actions_are_discovered_without_torch():
     code = "import sys; from ride_vo.benchmarks import actions; print(sorted(actions()), 'torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert "'extract'" in out.stdout and out.stdout.strip().endswith("False")
+
+
+def test_bench_run_reports_fps_per_method_and_size(tmp_path, capsys):
+    import json
+
+    from tracker_scene import make_sequence
+
+    from ride_vo.cli import main
+
+    root, _ = make_sequence(tmp_path / "seq", n_frames=4)
+    out, md = tmp_path / "run.json", tmp_path / "run.md"
+    argv = ["bench", "run", str(root), "--features", "orb", "--sizes", "native,160",
+            "--frames", "3", "-o", str(out), "--markdown", str(md)]  # fmt: skip
+    assert main(argv) == 0
+    res = json.loads(out.read_text())
+    rows = res["rows"]
+    assert [(r["features"], r["input_size"]) for r in rows] == [("orb", None), ("orb", 160)]
+    for r in rows:
+        assert r["frames"] == 3 and r["posed"] >= 2 and r["fps"] > 0
+        assert r["ms_per_frame"]["features"] > 0 and 0 < r["non_feature_share"] < 1
+    assert "| orb | 160 px | " in md.read_text()
+    with pytest.raises(SystemExit) as exc:  # argparse: usage + one-line error
+        main(["bench", "run", str(root), "--sizes", "32"])
+    assert exc.value.code == 2
+    assert "too small" in capsys.readouterr().err

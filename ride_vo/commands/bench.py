@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-HELP = "runtime benchmarks: `bench extract` (feature extraction speed, int8 cost)"
+HELP = "runtime benchmarks: `bench extract` (extraction speed, int8 cost), `bench run` (end-to-end fps)"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
