@@ -53,6 +53,10 @@ class TrackerConfig:
     features: str = "auto"  # auto: ride-t if model/ride-t.onnx exists, else sift
     max_keypoints: int = 2000
     input_size: int | None = None  # longest side for the extractor; None: auto (320 learned)
+    # learned features only: max-pool NMS radius in network-input px (0: none). Measured with
+    # ride-t (2,100 it) at 320 px: synth_gentle 0:40 SE(3) ATE 0.656 mm at 0 -> 0.256 at 2;
+    # SCARED d9 0:100 Sim(3) 0.254 -> 0.188 (4: 0.353, too few points), SE(3) 0.343 -> 0.441
+    nms_radius: int = 2
     matcher: str = "auto"  # mnn | ratio | dual_softmax | auto (learned: mnn, else ratio)
     ratio: float = 0.85
     dual_softmax_threshold: float = 0.5
@@ -313,6 +317,8 @@ class Tracker:
         opts: dict[str, Any] = {"max_keypoints": cfg.max_keypoints}
         if self.input_size is not None:
             opts["input_size"] = self.input_size
+        if self.feat_name in LEARNED and cfg.nms_radius > 0:
+            opts["nms_radius"] = int(cfg.nms_radius)
         self.extractor = load_extractor(self.feat_name, **opts)
         self.match_method, self.match_opts = _matcher_for(cfg, self.feat_name)
         from ride_vo.stereo_depth import StereoConfig

@@ -210,3 +210,26 @@ def test_yaml_config_and_monocular_sequence_is_a_clear_error(tmp_path):
     seq.rectification.is_stereo = False
     with pytest.raises(InputError, match="stereo"):
         track(seq, TrackerConfig(features="orb", record=False), tmp_path / "out")
+
+
+def test_nms_radius_reaches_learned_extractors_only(tmp_path, monkeypatch):
+    import ride_vo.features as features
+    from ride_vo.tracker import Tracker
+
+    root, _ = make_sequence(tmp_path / "seq", n_frames=2)
+    seq = open_sequence(root)
+    seen: dict[str, dict] = {}
+    real = features.load_extractor
+
+    def spy(name, **opts):
+        seen[name] = dict(opts)
+        return real("sift", max_keypoints=opts["max_keypoints"])
+
+    monkeypatch.setattr(features, "load_extractor", spy)
+    Tracker(seq, TrackerConfig(features="ride-t", record=False), tmp_path / "a")
+    assert seen["ride-t"]["nms_radius"] == TrackerConfig().nms_radius == 2
+    assert seen["ride-t"]["input_size"] == 320
+    Tracker(seq, TrackerConfig(features="silk-t", nms_radius=0, record=False), tmp_path / "b")
+    assert "nms_radius" not in seen["silk-t"]
+    Tracker(seq, TrackerConfig(features="sift", record=False), tmp_path / "c")
+    assert "nms_radius" not in seen["sift"] and "input_size" not in seen["sift"]

@@ -1,36 +1,3 @@
 #!/usr/bin/env bash
-# Ship the best ride-t checkpoint: model/ride-t.pt (weights only, ride-vo checkpoint
-# format), model/ride-t.onnx + model/ride-t.json (export_onnx, raw layout), and the
-# training logs and curves under model/train_logs/ride-t/.
-#   bash tools/ship_ride_t.sh [checkpoints/ride-t]
-set -euo pipefail
-cd "$(dirname "$0")/.."
-RUN=${1:-checkpoints/ride-t}
-.venv/bin/python - "$RUN" <<'PY'
-import shutil, sys
-from pathlib import Path
-
-from ride_vo.ride import export as ex
-from ride_vo.ride.train.plots import plot_curves
-
-run = Path(sys.argv[1])
-best = run / "best.pt"
-ck = ex.read_checkpoint(best)
-model = ex.model_from_checkpoint_dict(ck, str(best))
-info = ex.checkpoint_info(ck)
-info["source_checkpoint"] = f"{run.name}/best.pt"
-last = ex.read_checkpoint(run / "last.pt")
-info["run_iterations_at_ship"] = int(last["iteration"])
-info["run_elapsed_s_at_ship"] = float(last.get("elapsed_s", 0.0))
-name = model.config.name
-ex.save_checkpoint(model, f"model/{name}.pt", info=info)
-ex.export_onnx(model, f"model/{name}.onnx", training=info)
-logs = Path("model/train_logs") / name
-logs.mkdir(parents=True, exist_ok=True)
-for f in ("train.csv", "val.csv", "config.json"):
-    if (run / f).exists():
-        shutil.copy(run / f, logs / f)
-plot_curves(logs, logs / "curves.png")
-print(f"shipped {name}: best iteration {info.get('iteration')}, best {info.get('best')}, "
-      f"run at {info['run_iterations_at_ship']} iterations")
-PY
+# Ship the best ride-t checkpoint (see tools/ship_model.sh).
+exec bash "$(dirname "$0")/ship_model.sh" "${1:-checkpoints/ride-t}"
