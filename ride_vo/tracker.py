@@ -57,6 +57,10 @@ class TrackerConfig:
     # ride-t (2,100 it) at 320 px: synth_gentle 0:40 SE(3) ATE 0.656 mm at 0 -> 0.256 at 2;
     # SCARED d9 0:100 Sim(3) 0.254 -> 0.188 (4: 0.353, too few points), SE(3) 0.343 -> 0.441
     nms_radius: int = 2
+    # learned features: parabola refinement of keypoints on the score map. Off: with ride-t
+    # (2,100 it, 320 px, NMS 2) it helped synth_gentle 0:40 (SE(3) 0.256 -> 0.129 mm) but not
+    # SCARED d9 0:100 (Sim(3) 0.188 -> 0.231 mm, SE(3) 0.441 -> 0.482)
+    subpixel: bool = False
     matcher: str = "auto"  # mnn | ratio | dual_softmax | auto (learned: mnn, else ratio)
     ratio: float = 0.85
     dual_softmax_threshold: float = 0.5
@@ -319,6 +323,8 @@ class Tracker:
             opts["input_size"] = self.input_size
         if self.feat_name in LEARNED and cfg.nms_radius > 0:
             opts["nms_radius"] = int(cfg.nms_radius)
+        if self.feat_name in LEARNED and cfg.subpixel:
+            opts["subpixel"] = True
         self.extractor = load_extractor(self.feat_name, **opts)
         self.match_method, self.match_opts = _matcher_for(cfg, self.feat_name)
         from ride_vo.stereo_depth import StereoConfig

@@ -14,6 +14,7 @@ from ride_vo.features.ride import (
     align_sparse,
     net_input_size,
     select_keypoints,
+    subpixel_offsets,
     to_image_pixels,
 )
 
@@ -221,3 +222,39 @@ def test_extractor_on_upright_silk_model(tmp_path):
     r = np.round(f.keypoints[:, 1]).astype(int) - 9
     assert np.abs(f.scores - s[0, 0].numpy()[r, c]).max() < 1e-5
     assert np.abs(f.descriptors - d[0].numpy()[:, r, c].T).max() < 1e-4
+
+
+def test_subpixel_offsets_recover_a_known_peak():
+    yy, xx = np.mgrid[0:21, 0:21].astype(np.float32)
+    x0, y0 = 10.3, 9.8  # a parabola's vertex is exact for a quadratic score
+    score = 10.0 - (xx - x0) ** 2 - 0.5 * (yy - y0) ** 2
+    dx, dy = subpixel_offsets(score, np.array([10, 10, 0]), np.array([10, 20, 5]))
+    assert dx[0] == pytest.approx(0.3, abs=1e-4) and dy[0] == pytest.approx(-0.2, abs=1e-4)
+    assert dx[1] == 0.0  # on the map's edge: left as is
+    assert dy[2] == 0.0 and -0.5 <= dx[2] <= 0.5  # top row: no vertical neighbour
+    flat = np.ones((5, 5), np.float32)  # no peak: no offset
+    assert subpixel_offsets(flat, np.array([2]), np.array([2])) == (0.0, 0.0)
+
+
+def test_extractor_subpixel_moves_keypoints_to_the_score_peak(tiny):
+    path = tiny[1]
+    rng = np.random.default_rng(4)
+    img = cv2.GaussianBlur(rng.integers(0, 256, (120, 160), dtype=np.uint8), (5, 5), 1.5)
+    b = RideExtractor(path, max_keypoints=1, subpixel=True)
+    real = b.run_network
+
+    def bump(x):  # the real outputs, with one smooth score peak at map (x 30.25, y 20.6)
+        outs = real(x)
+        i = b.outputs.index("score")
+        h, w = outs[i].shape[2:]
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+        outs[i] = (1.0 - 0.01 * ((xx - 30.25) ** 2 + (yy - 20.6) ** 2))[None, None]
+        return outs
+
+    b.run_network = bump
+    f = b(img)
+    assert f.keypoints[0] == pytest.approx([30.25 + BORDER, 20.6 + BORDER], abs=1e-3)
+    a = RideExtractor(path, max_keypoints=1)
+    a.run_network = bump
+    assert np.array_equal(a(img).keypoints[0], [30.0 + BORDER, 21.0 + BORDER])
+    assert np.array_equal(a(img).descriptors, f.descriptors)

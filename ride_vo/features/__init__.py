@@ -12,7 +12,7 @@ Names: ``ride``, ``ride-l``, ``ride-t``, ``silk``, ``silk-t`` (learned; need ``m
 written by ``ride-vo train`` + ``ride-vo export``) and ``sift``, ``orb``, ``akaze``
 (OpenCV). Common options: ``max_keypoints`` (default 10000), ``input_size`` (resize the
 longest side to this many px before extraction; keypoints are still returned in the
-given image's pixels), ``nms_radius``, ``border_margin``, ``score_threshold``, ``threads``.
+given image's pixels), ``nms_radius``, ``subpixel`` (learned), ``border_margin``, ``score_threshold``, ``threads``.
 Learned extractors also take ``model_path`` and ``providers`` (onnxruntime); classical ones
 pass other keyword options to the OpenCV create function (e.g. ``fastThreshold`` for ORB)
 and SIFT takes ``rootsift``.

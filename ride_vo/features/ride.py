@@ -116,6 +116,37 @@ def select_keypoints(
     return (flat // W).astype(np.int64), (flat % W).astype(np.int64), vals
 
 
+def subpixel_offsets(
+    score: np.ndarray, rows: np.ndarray, cols: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel peak offsets (dx, dy) in map px, each in [-0.5, 0.5], at integer keypoints.
+
+    A parabola through the score and its two neighbours along each axis separately; its
+    vertex is the offset. Where the three values do not form a peak (curvature >= 0) or a
+    neighbour lies outside the map, the offset is 0. Pure function of the score map.
+    """
+    s = np.asarray(score, dtype=np.float32)
+    H, W = s.shape
+    r = np.asarray(rows, dtype=np.int64)
+    c = np.asarray(cols, dtype=np.int64)
+
+    def axis_offset(prev: np.ndarray, mid: np.ndarray, nxt: np.ndarray, ok: np.ndarray):
+        curv = prev - 2.0 * mid + nxt
+        use = ok & (curv < 0)
+        off = np.zeros(mid.shape, np.float32)
+        off[use] = 0.5 * (prev[use] - nxt[use]) / curv[use]
+        return np.clip(off, -0.5, 0.5)
+
+    okx = (c > 0) & (c < W - 1)
+    oky = (r > 0) & (r < H - 1)
+    cm, cp = np.clip(c - 1, 0, W - 1), np.clip(c + 1, 0, W - 1)
+    rm, rp = np.clip(r - 1, 0, H - 1), np.clip(r + 1, 0, H - 1)
+    mid = s[r, c]
+    dx = axis_offset(s[r, cm], mid, s[r, cp], okx)
+    dy = axis_offset(s[rm, c], mid, s[rp, c], oky)
+    return dx, dy
+
+
 def align_sparse(raw: np.ndarray, group_order: int) -> tuple[np.ndarray, np.ndarray]:
     """Orientation index and aligned, L2-normalised descriptors from raw fields.
 
@@ -173,6 +204,8 @@ class RideExtractor:
     max_keypoints: top-k (<= 0: all). input_size: None (native), int (longest side in px) or
     (w, h): the image is resized before the network and keypoints are scaled back.
     nms_radius: max-pool NMS radius in network-input px (0 = none, SiLK's default).
+    subpixel: refine each keypoint by a parabola through its score neighbours
+    (:func:`subpixel_offsets`; off by default, as in SiLK and the paper's evaluation).
     border_margin: extra network-input px dropped at each side beyond the ``border``
     (18 px) the network never sees. score_threshold: keep score > threshold. threads:
     onnxruntime intra-op threads. providers: onnxruntime providers (default CUDA when
@@ -185,6 +218,7 @@ class RideExtractor:
         max_keypoints: int = 10000,
         input_size: int | tuple[int, int] | None = None,
         nms_radius: int = 0,
+        subpixel: bool = False,
         border_margin: int = 0,
         score_threshold: float = 0.0,
         threads: int | None = None,
@@ -196,6 +230,7 @@ class RideExtractor:
         self.max_keypoints = int(max_keypoints)
         self.input_size = input_size
         self.nms_radius = int(nms_radius)
+        self.subpixel = bool(subpixel)
         self.border_margin = int(border_margin)
         self.score_threshold = float(score_threshold)
         self.border = int(self.meta["border"])
@@ -268,6 +303,9 @@ class RideExtractor:
         else:
             ori = (orient.astype(np.float32) * np.float32(360.0 / self.group_order)) % 360.0
         xy_net = np.stack([cols + self.border, rows + self.border], axis=1).astype(np.float32)
+        if self.subpixel and len(rows):
+            dx, dy = subpixel_offsets(score, rows, cols)
+            xy_net += np.stack([dx, dy], axis=1)
         kps = xy_net if net_size == image_size else to_image_pixels(xy_net, net_size, image_size)
         return Features(
             kps.astype(np.float32),
