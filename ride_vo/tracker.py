@@ -232,17 +232,31 @@ def resolve_features(cfg: TrackerConfig) -> tuple[str, int | None, str]:
 
     name = cfg.features.lower()
     note = ""
+    gpu = _onnx_gpu()
     if name == "auto":
-        if default_model_path("ride-t").is_file():
+        if gpu and default_model_path("ride").is_file():
+            name = "ride"
+            note = f"auto: ride ({default_model_path('ride')}) at full size on the GPU"
+        elif default_model_path("ride-t").is_file():
             name = "ride-t"
-            note = f"auto: ride-t ({default_model_path('ride-t')}) at reduced input size"
+            where = "full size on the GPU" if gpu else "reduced input size on the CPU"
+            note = f"auto: ride-t ({default_model_path('ride-t')}) at {where}"
         else:
             name = "sift"
             note = f"auto: {default_model_path('ride-t')} not found, fell back to sift"
     size = cfg.input_size
-    if size is None and name in LEARNED:
+    if size is None and name in LEARNED and not gpu:
         size = 320  # ride-t at 320 px: ~1.8 s/frame on the 2-core CPU (400 px: ~3.6 s)
     return name, size, note
+
+
+def _onnx_gpu() -> bool:
+    """True when onnxruntime can run on CUDA here (learned features then run at full size)."""
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        return False
+    return "CUDAExecutionProvider" in ort.get_available_providers()
 
 
 def _matcher_for(cfg: TrackerConfig, name: str) -> tuple[str, dict[str, Any]]:

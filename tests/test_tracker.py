@@ -233,3 +233,18 @@ def test_nms_radius_reaches_learned_extractors_only(tmp_path, monkeypatch):
     assert "nms_radius" not in seen["silk-t"]
     Tracker(seq, TrackerConfig(features="sift", record=False), tmp_path / "c")
     assert "nms_radius" not in seen["sift"] and "input_size" not in seen["sift"]
+
+
+def test_auto_features_follow_the_machine(tmp_path, monkeypatch):
+    import ride_vo.tracker as tr
+
+    monkeypatch.setenv("RIDE_VO_MODEL_DIR", str(tmp_path))
+    monkeypatch.setattr(tr, "_onnx_gpu", lambda: False)
+    assert tr.resolve_features(TrackerConfig())[:2] == ("sift", None)
+    (tmp_path / "ride-t.onnx").write_bytes(b"")
+    (tmp_path / "ride.onnx").write_bytes(b"")
+    assert tr.resolve_features(TrackerConfig())[:2] == ("ride-t", 320)  # CPU: reduced size
+    assert tr.resolve_features(TrackerConfig(input_size=480))[:2] == ("ride-t", 480)
+    monkeypatch.setattr(tr, "_onnx_gpu", lambda: True)
+    assert tr.resolve_features(TrackerConfig())[:2] == ("ride", None)  # GPU: full size
+    assert tr.resolve_features(TrackerConfig(features="ride-t"))[:2] == ("ride-t", None)
