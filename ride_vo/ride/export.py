@@ -147,9 +147,9 @@ def load_checkpoint(path: str | Path) -> nn.Module:
 
 def checkpoint_info(ckpt: dict) -> dict:
     """``ckpt['info']`` plus the JSON-friendly top-level training keys of other writers'
-    checkpoints (``iteration``, ``best``, ``elapsed_s``, ``data``, ``train_config``)."""
+    checkpoints (``iteration``, ``best``, ``elapsed_s``, ``data``, ``data_history``, ``train_config``)."""
     info = dict(ckpt.get("info") or {})
-    for key in ("iteration", "best", "elapsed_s", "data", "train_config"):
+    for key in ("iteration", "best", "elapsed_s", "data", "data_history", "train_config"):
         if key in ckpt and key not in info:
             try:
                 json.dumps(ckpt[key])
