@@ -4,6 +4,7 @@
 # Resumable: a step whose results.json exists is skipped. Logs in OUT/<step>.log.
 #   bash tools/eval_learned.sh [OUT]          # default runs/eval_learned
 #   MODELS="silk-t" CLASSICAL=0 bash tools/eval_learned.sh runs/eval_silk   # one model only
+#   STEPS="temporal_scared rotation_scared" bash tools/eval_learned.sh   # some steps only
 # On the 2-core box ride-t at 640x512 takes 6-8 s per image, so the subsets are chosen to
 # keep the whole script near an hour; the classical full-protocol tables stay as they are.
 set -uo pipefail
@@ -13,6 +14,7 @@ DATA=${RIDE_VO_SHARED_DATA:-../shared/data}
 D9="$DATA/scared_d9_640"
 MODELS=${MODELS:-ride-t silk-t}
 CLASSICAL=${CLASSICAL:-1}
+STEPS=${STEPS:-all}
 mkdir -p "$OUT"
 feats() {  # learned models (each also with the extra matchers given), then classical ones
   local extra=$1 classical=$2 out="" m x
@@ -27,6 +29,7 @@ step() {  # name, then the ride-vo arguments
   local name=$1
   shift
   if [ -f "$OUT/$name/results.json" ]; then echo "skip $name (done)"; return; fi
+  if [ "$STEPS" != all ] && [[ " $STEPS " != *" $name "* ]]; then return; fi
   echo "$(date -u +%H:%M:%S) start $name: ride-vo $*"
   local t0=$SECONDS
   .venv/bin/ride-vo "$@" -o "$OUT/$name" -q > "$OUT/$name.log" 2>&1
