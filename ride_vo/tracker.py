@@ -52,7 +52,7 @@ class TrackerConfig:
     # features
     features: str = "auto"  # auto: ride-t if model/ride-t.onnx exists, else sift
     max_keypoints: int = 2000
-    input_size: int | None = None  # longest side for the extractor; None: auto (320 learned)
+    input_size: int | None = None  # extractor's longest side; None: auto (320 learned), 0: native
     # learned features only: max-pool NMS radius in network-input px (0: none). Measured with
     # ride-t (2,100 it) at 320 px: synth_gentle 0:40 SE(3) ATE 0.656 mm at 0 -> 0.256 at 2;
     # SCARED d9 0:100 Sim(3) 0.254 -> 0.188 (4: 0.353, too few points), SE(3) 0.343 -> 0.441
@@ -247,6 +247,8 @@ def resolve_features(cfg: TrackerConfig) -> tuple[str, int | None, str]:
     size = cfg.input_size
     if size is None and name in LEARNED and not gpu:
         size = 320  # ride-t at 320 px: ~1.8 s/frame on the 2-core CPU (400 px: ~3.6 s)
+    if size == 0:  # asked for the native size
+        size = None
     return name, size, note
 
 

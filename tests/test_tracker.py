@@ -245,6 +245,7 @@ def test_auto_features_follow_the_machine(tmp_path, monkeypatch):
     (tmp_path / "ride.onnx").write_bytes(b"")
     assert tr.resolve_features(TrackerConfig())[:2] == ("ride-t", 320)  # CPU: reduced size
     assert tr.resolve_features(TrackerConfig(input_size=480))[:2] == ("ride-t", 480)
+    assert tr.resolve_features(TrackerConfig(input_size=0))[:2] == ("ride-t", None)  # native
     monkeypatch.setattr(tr, "_onnx_gpu", lambda: True)
     assert tr.resolve_features(TrackerConfig())[:2] == ("ride", None)  # GPU: full size
     assert tr.resolve_features(TrackerConfig(features="ride-t"))[:2] == ("ride-t", None)

@@ -79,8 +79,7 @@ def bench_one(seq, features: str, size: int | None, frames: int, preset: str) ->
     cfg = get_preset(preset)
     cfg.features = features
     cfg.record = False
-    if size is not None:
-        cfg.input_size = size
+    cfg.input_size = 0 if size is None else size  # 0: native (None would be the auto size)
     with tempfile.TemporaryDirectory(prefix="ride-vo-bench-") as tmp:
         t0 = time.perf_counter()
         res = track(seq, cfg, tmp, frames=range(min(frames, len(seq))))
