@@ -337,10 +337,11 @@ class Tracker:
         opts: dict[str, Any] = {"max_keypoints": cfg.max_keypoints}
         if self.input_size is not None:
             opts["input_size"] = self.input_size
-        if self.feat_name in LEARNED and cfg.nms_radius > 0:
-            opts["nms_radius"] = int(cfg.nms_radius)
-        if self.feat_name in LEARNED and cfg.subpixel:
-            opts["subpixel"] = True
+        if self.feat_name in LEARNED:  # options only RideExtractor takes
+            if cfg.nms_radius > 0:
+                opts["nms_radius"] = int(cfg.nms_radius)
+            if cfg.subpixel:
+                opts["subpixel"] = True
         self.extractor = load_extractor(self.feat_name, **opts)
         self.match_method, self.match_opts = _matcher_for(cfg, self.feat_name)
         from ride_vo.stereo_depth import StereoConfig
@@ -593,12 +594,12 @@ class Tracker:
             for k in win:
                 k.T_wc = res.poses[k.id]
             self.landmarks.update(res.points)
-            # keyframe 3D points follow the refined landmarks
-            for k in win if self.cfg.ba_update_points else []:
-                sel = k.landmark >= 0
-                if sel.any():
-                    Xw = np.array([self.landmarks[int(j)] for j in k.landmark[sel]])
-                    k.points_cam[sel] = geo.transform_points(geo.inv_se3(k.T_wc), Xw)
+            if self.cfg.ba_update_points:  # keyframe 3D points follow the refined landmarks
+                for k in win:
+                    sel = k.landmark >= 0
+                    if sel.any():
+                        Xw = np.array([self.landmarks[int(j)] for j in k.landmark[sel]])
+                        k.points_cam[sel] = geo.transform_points(geo.inv_se3(k.T_wc), Xw)
         times["refine"] = (time.perf_counter() - t0) * 1e3
         self.ba_stats.append(
             {

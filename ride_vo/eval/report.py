@@ -92,12 +92,7 @@ def plot_pose_by(results: dict, key: str, path: str | Path, thr: float = 10.0) -
     ax.set_xticks(x)
     ax.set_xlabel("roll of the second image (degrees)" if key == "roll" else f"frame {key}")
     ax.set_ylabel(f"pose AUC @ {thr:g} deg")
-    ax.set_ylim(0, 1.02)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _finish(plt, fig, ax, path)
 
 
 def pose_pivot(results: dict, key: str, thr: float) -> str:
@@ -118,6 +113,18 @@ def _plt():
     return plt
 
 
+def _finish(plt, fig, ax, path: str | Path, unit_y: bool = True, grid_axis: str = "both") -> None:
+    """The common end of every plot here: [0, 1] y axis (scores, fractions), grid, legend,
+    saved at 110 dpi and closed."""
+    if unit_y:
+        ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3, axis=grid_axis)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def plot_rotation_curve(results: dict, path: str | Path, eps: float = 3.0) -> None:
     """MMA at ``eps`` px per rotation angle, one line per method."""
     plt = _plt()
@@ -129,13 +136,8 @@ def plot_rotation_curve(results: dict, path: str | Path, eps: float = 3.0) -> No
         )
     ax.set_xlabel("rotation (degrees)")
     ax.set_ylabel(f"MMA @ {eps:g} px")
-    ax.set_ylim(0, 1.02)
     ax.set_xticks(range(0, 361, 45))
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _finish(plt, fig, ax, path)
 
 
 def plot_pose_groups(results: dict, path: str | Path, xlabel: str, thr: float = 10.0) -> None:
@@ -148,12 +150,7 @@ def plot_pose_groups(results: dict, path: str | Path, xlabel: str, thr: float = 
         ax.set_xticks(range(len(gs)), [str(g) for g in gs])
     ax.set_xlabel(xlabel)
     ax.set_ylabel(f"pose AUC @ {thr:g} deg")
-    ax.set_ylim(0, 1.02)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _finish(plt, fig, ax, path)
 
 
 def plot_pose_cdf(results: dict, path: str | Path, max_deg: float = 20.0) -> None:
@@ -172,12 +169,7 @@ def plot_pose_cdf(results: dict, path: str | Path, max_deg: float = 20.0) -> Non
     ax.set_xlabel("pose error (degrees)")
     ax.set_ylabel("fraction of pairs")
     ax.set_xlim(0, max_deg)
-    ax.set_ylim(0, 1.02)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _finish(plt, fig, ax, path)
 
 
 def plot_tracking(results: dict, path: str | Path) -> None:
@@ -195,8 +187,4 @@ def plot_tracking(results: dict, path: str | Path) -> None:
     ax.set_xticks(range(max(len(r["per_point"]) for r in results.values())))
     ax.set_xlabel("tracked point")
     ax.set_ylabel("mean error / image height")
-    ax.grid(alpha=0.3, axis="y")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _finish(plt, fig, ax, path, unit_y=False, grid_axis="y")
