@@ -11,6 +11,8 @@ Sequences:
 Prints a Markdown table and writes every number to JSON.
 
     python tools/bench_tracker.py --features sift orb --frames 60 --json runs/bench/tracker.json
+    python tools/bench_tracker.py --features ride-t --synth --model-dir /tmp/m \
+        --set ransac_threshold_px=2 pixel_sigma=2    # other weights, other tracker settings
 """
 
 from __future__ import annotations
@@ -61,17 +63,37 @@ def write_synth(kind: str, out: Path, frames: int, seed: int = 0) -> Path:
     return out
 
 
+def parse_settings(items: list[str]) -> dict:
+    """``KEY=VALUE`` strings -> TrackerConfig overrides (VALUE read as JSON, else a string)."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"--set {item!r}: expected KEY=VALUE")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
 def run_one(
-    seq_path: Path, features: str, out: Path, frames: str | None, gt: Path | None, preset: str
+    seq_path: Path,
+    features: str,
+    out: Path,
+    frames: str | None,
+    gt: Path | None,
+    preset: str,
+    settings: dict | None = None,
 ) -> dict:
     from ride_vo.datasets import open_sequence
-    from ride_vo.tracker import parse_frames, track
+    from ride_vo.tracker import TrackerConfig, parse_frames, track
     from ride_vo.tracker import preset as get_preset
 
     seq = open_sequence(seq_path, ground_truth=gt)
-    cfg = get_preset(preset)
-    cfg.features = features
-    cfg.record = False
+    cfg = TrackerConfig.from_dict(
+        {**(settings or {}), "features": features, "record": False}, base=get_preset(preset)
+    )
     t0 = time.perf_counter()
     res = track(seq, cfg, out, frames=parse_frames(frames, len(seq)))
     wall = time.perf_counter() - t0
@@ -154,11 +176,26 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--preset", default="default")
     p.add_argument(
+        "--set",
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        help="TrackerConfig overrides on top of the preset, e.g. ransac_threshold_px=2",
+    )
+    p.add_argument(
+        "--model-dir",
+        default=None,
+        help="folder of <name>.onnx weights to use instead of model/ (sets RIDE_VO_MODEL_DIR)",
+    )
+    p.add_argument(
         "--work", default=str(REPO / "runs" / "bench"), help="sequences and runs go here"
     )
     p.add_argument("--json", default=None, help="JSON output (default: WORK/tracker.json)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
+    settings = parse_settings(args.set)
+    if args.model_dir:
+        os.environ["RIDE_VO_MODEL_DIR"] = str(Path(args.model_dir).resolve())
 
     from ride_vo.features import default_model_path
 
@@ -174,7 +211,9 @@ def main(argv: list[str] | None = None) -> int:
             f"[bench] {kind}: sequence ready in {time.perf_counter() - t0:.0f} s", file=sys.stderr
         )
         for feat in feats:
-            r = run_one(seq, feat, work / "runs" / f"{kind}_{feat}", None, None, args.preset)
+            r = run_one(
+                seq, feat, work / "runs" / f"{kind}_{feat}", None, None, args.preset, settings
+            )
             r["sequence"] = f"synth {kind}"
             rows.append(r)
             print(table([r]).splitlines()[-1], file=sys.stderr)
@@ -188,6 +227,7 @@ def main(argv: list[str] | None = None) -> int:
                 args.scared_frames,
                 gt,
                 args.preset,
+                settings,
             )
             r["sequence"] = f"SCARED d9 {args.scared_frames}"
             rows.append(r)
@@ -201,6 +241,8 @@ def main(argv: list[str] | None = None) -> int:
         ),
         "machine": f"{platform.machine()} {platform.processor() or ''} cpus={__import__('os').cpu_count()}",
         "load_average_at_end": list(os.getloadavg()),
+        "settings": settings,
+        "model_dir": os.environ.get("RIDE_VO_MODEL_DIR"),
         "rows": rows,
     }
     out.write_text(json.dumps(meta, indent=2))
