@@ -7,6 +7,7 @@ import sys
 
 import numpy as np
 import pytest
+from blob_images import blob_image, rot90_ccw
 
 from ride_vo.errors import InputError, NotAvailableError
 from ride_vo.features import (
@@ -19,23 +20,6 @@ from ride_vo.features import (
 )
 from ride_vo.features.base import Features
 from ride_vo.matching import match
-
-
-def blob_image(w: int = 160, h: int = 128, n: int = 80, seed: int = 0) -> np.ndarray:
-    """Random Gaussian blobs on grey (the same fixture as tests/test_classical.py)."""
-    rng = np.random.default_rng(seed)
-    img = np.full((h, w), 90.0, np.float32)
-    yy, xx = np.mgrid[0:h, 0:w]
-    for _ in range(n):
-        x, y = rng.uniform(0, w), rng.uniform(0, h)
-        s, a = rng.uniform(1.5, 6.0), rng.uniform(-120, 120)
-        img += a * np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * s * s))
-    return np.clip(img, 0, 255).astype(np.uint8)
-
-
-def rot90_ccw(points: np.ndarray, width: int) -> np.ndarray:
-    """(x, y) -> its pixel in np.rot90(image): (y, width - 1 - x)."""
-    return np.stack([points[:, 1], width - 1 - points[:, 0]], axis=1)
 
 
 def test_names_and_availability() -> None:
