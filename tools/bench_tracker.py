@@ -239,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
         "command": " ".join(
             ["python", "tools/bench_tracker.py"] + (argv if argv is not None else sys.argv[1:])
         ),
-        "machine": f"{platform.machine()} {platform.processor() or ''} cpus={__import__('os').cpu_count()}",
+        "machine": f"{platform.machine()} {platform.processor() or ''} cpus={os.cpu_count()}",
         "load_average_at_end": list(os.getloadavg()),
         "settings": settings,
         "model_dir": os.environ.get("RIDE_VO_MODEL_DIR"),

@@ -46,30 +46,30 @@ step() {  # name, then the ride-vo arguments
   echo "$(date -u +%H:%M:%S) end $name: rc $rc in $((SECONDS - t0)) s"
 }
 if [ "$PROTOCOL" = full ]; then
-  # SIFT runs beside the learned rows even with CLASSICAL=0: its numbers must equal those of
-  # the classical table, which checks that the pairs are the same.
-  if [ "$CLASSICAL" = 1 ]; then POSE="sift:ratio orb akaze" ROT="sift orb akaze"
-  else POSE="sift:ratio" ROT="sift"; fi
+  # The learned models with MNN only, and SIFT beside them even with CLASSICAL=0: its
+  # numbers must equal those of the classical table, which checks that the pairs are the same.
+  if [ "$CLASSICAL" = 1 ]; then POSE="$MODELS sift:ratio orb akaze" ROT="$MODELS sift orb akaze"
+  else POSE="$MODELS sift:ratio" ROT="$MODELS sift"; fi
   # Ordered by what ranks the methods first (temporal + rolled, then stereo, keyframe pairs,
   # then the two rotation tables), so a stopped run has the most useful steps done.
   step temporal_scared eval pose "$D9" --pairs temporal --frames 1-100 \
     --gt "$D9/pseudo_gt_frames_001-100_tum_mm.txt" --gaps 1 3 6 --step 10 \
-    --rolls 0 45 90 135 180 --features $(CLASSICAL=0 feats "" "") $POSE
+    --rolls 0 45 90 135 180 --features $POSE
   step stereo_scared eval pose "$D9" --pairs stereo --frames 101-191 \
-    --features $(CLASSICAL=0 feats "" "") $POSE
+    --features $POSE
   KF="$OUT/synth_keyframe/dataset_synth/keyframe_1"
   if wanted keyframe_synth && [ ! -d "$KF" ]; then  # the generated keyframe of section 2
     .venv/bin/ride-vo synth "$OUT/synth_keyframe" --frames 60 --seed 3 --motion gentle \
       --format scared -q > "$OUT/synth_keyframe.log" 2>&1
   fi
   step keyframe_synth eval pose "$KF" --pairs keyframe --every 10 \
-    --features $(CLASSICAL=0 feats "" "") $POSE
+    --features $POSE
   step rotation_scared eval rotation "$D9" --frames 101-191 --count 10 \
-    --features $(CLASSICAL=0 feats "" "") $ROT
+    --features $ROT
   step rotation_synth eval rotation sequences/synth_gentle --count 10 --angle-step 30 \
-    --features $(CLASSICAL=0 feats "" "") $ROT
+    --features $ROT
   step temporal_synth eval pose sequences/synth_gentle --pairs temporal --gaps 1 3 6 --step 6 \
-    --rolls 0 45 90 135 180 --features $(CLASSICAL=0 feats "" "") $POSE
+    --rolls 0 45 90 135 180 --features $POSE
 else
   step temporal_scared eval pose "$D9" --pairs temporal --frames 1-100 \
     --gt "$D9/pseudo_gt_frames_001-100_tum_mm.txt" --gaps 3 6 --step 20 \
