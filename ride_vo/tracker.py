@@ -1016,19 +1016,30 @@ def trajectory_accuracy(
 
 
 def parse_frames(spec: str | None, n: int) -> range:
-    """'START:END' (0-based, END exclusive, either may be empty) -> range over [0, n)."""
+    """'START:END[:STEP]' (0-based, END exclusive, either may be empty) -> range over [0, n).
+
+    STEP (default 1) keeps every STEP-th frame, e.g. ``0:100:2`` for frames 0, 2, ..., 98:
+    the same video at half the frame rate, with twice the motion between frames.
+    """
     if not spec:
         return range(n)
+    parts = spec.split(":")
     try:
-        a, _, b = spec.partition(":")
-        start = int(a) if a.strip() else 0
-        end = int(b) if b.strip() else n
+        if len(parts) not in (2, 3):
+            raise ValueError
+        start = int(parts[0]) if parts[0].strip() else 0
+        end = int(parts[1]) if parts[1].strip() else n
+        step = int(parts[2]) if len(parts) == 3 and parts[2].strip() else 1
     except ValueError:
-        raise InputError(f"--frames {spec!r}: expected START:END (integers)") from None
+        raise InputError(
+            f"--frames {spec!r}: expected START:END or START:END:STEP (integers)"
+        ) from None
+    if step < 1:
+        raise InputError(f"--frames {spec!r}: STEP must be a positive integer")
     start, end = max(0, start), min(n, end)
     if start >= end:
         raise InputError(f"--frames {spec!r}: empty range for a sequence of {n} frames")
-    return range(start, end)
+    return range(start, end, step)
 
 
 def track(

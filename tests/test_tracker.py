@@ -129,6 +129,12 @@ def test_config_presets_files_and_frame_ranges(tmp_path):
     assert parse_frames("2:5", 10) == range(2, 5)
     assert parse_frames(":3", 10) == range(0, 3)
     assert parse_frames(None, 4) == range(4)
+    assert parse_frames("0:100:2", 50) == range(0, 50, 2)
+    assert parse_frames("1::3", 10) == range(1, 10, 3)
+    with pytest.raises(InputError, match="STEP"):
+        parse_frames("0:10:0", 10)
+    with pytest.raises(InputError):
+        parse_frames("0:1:2:3", 10)
     with pytest.raises(InputError):
         parse_frames("5:2", 10)
     with pytest.raises(InputError):

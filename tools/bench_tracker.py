@@ -172,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--scared-frames",
         default="0:100",
-        help="0-based START:END of the SCARED frames (default 0:100 = frames 1-100)",
+        help="0-based START:END[:STEP] of the SCARED frames (default 0:100 = frames 1-100)",
     )
     p.add_argument("--preset", default="default")
     p.add_argument(

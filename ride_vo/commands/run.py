@@ -23,7 +23,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--features",
         help="extractor: ride-t, ride, ride-l, silk, silk-t, sift, orb, akaze (default: auto)",
     )
-    p.add_argument("--frames", help="START:END, 0-based, END exclusive (default: all)")
+    p.add_argument(
+        "--frames",
+        help="START:END[:STEP], 0-based, END exclusive; STEP keeps every STEP-th frame (default: all)",
+    )
     p.add_argument("--config", help="JSON/YAML file of tracker settings (may name a 'preset')")
     p.add_argument("--preset", help="named preset: default, fast, accurate")
     p.add_argument("--ground-truth", help="TUM file of ground truth overriding the sequence's own")
