@@ -26,6 +26,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 REPO = Path(__file__).resolve().parents[1]
 SYNTH = {
     "gentle": {"motion": "gentle", "deform": "none"},
@@ -152,6 +154,45 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def ratios_vs_sift(rows: list[dict]) -> dict:
+    """Per feature type: ATE / SIFT's ATE on each sequence both ran, and their geometric mean.
+
+    The issue's SCARED target is a ratio (RIDE's Sim(3) ATE at most 0.8x SIFT's); one run is
+    one sample of it, so the benchmark can run several (``--scared-frames``) and pool them.
+    """
+    sift = {r["sequence"]: r for r in rows if r["features"] == "sift"}
+    out: dict = {}
+    for r in rows:
+        s = sift.get(r["sequence"])
+        if r["features"] == "sift" or s is None:
+            continue
+        d = out.setdefault(r["features"], {"sequences": [], "sim3": [], "se3": []})
+        d["sequences"].append(r["sequence"])
+        for key, col in (("sim3", "ate_sim3_mm"), ("se3", "ate_se3_mm")):
+            ok = r.get(col) is not None and s.get(col) and r[col] > 0
+            d[key].append(r[col] / s[col] if ok else None)
+    for d in out.values():
+        for key in ("sim3", "se3"):
+            v = [x for x in d[key] if x is not None]
+            d[f"{key}_geomean"] = float(np.exp(np.mean(np.log(v)))) if v else None
+    return out
+
+
+def ratio_table(ratios: dict) -> str:
+    lines = [
+        "| features | sequence | Sim(3) ATE / SIFT's | SE(3) ATE / SIFT's |",
+        "|---|---|---|---|",
+    ]
+    for feat, d in ratios.items():
+        for seq, a, b in zip(d["sequences"], d["sim3"], d["se3"]):
+            lines.append(f"| {feat} | {seq} | {_f(a, '.2f')} | {_f(b, '.2f')} |")
+        lines.append(
+            f"| {feat} | geometric mean of {len(d['sequences'])} | "
+            f"{_f(d['sim3_geomean'], '.2f')} | {_f(d['se3_geomean'], '.2f')} |"
+        )
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -171,8 +212,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument(
         "--scared-frames",
-        default="0:100",
-        help="0-based START:END[:STEP] of the SCARED frames (default 0:100 = frames 1-100)",
+        nargs="+",
+        default=["0:100"],
+        metavar="START:END[:STEP]",
+        help="0-based samples of the SCARED frames, one run each (default 0:100 = frames 1-100)",
     )
     p.add_argument("--preset", default="default")
     p.add_argument(
@@ -219,20 +262,25 @@ def main(argv: list[str] | None = None) -> int:
             print(table([r]).splitlines()[-1], file=sys.stderr)
     if args.scared and Path(args.scared).is_dir():
         gt = Path(args.scared) / "pseudo_gt_frames_001-100_tum_mm.txt"
-        for feat in feats:
-            r = run_one(
-                Path(args.scared),
-                feat,
-                work / "runs" / f"scared_d9_{feat}",
-                args.scared_frames,
-                gt,
-                args.preset,
-                settings,
-            )
-            r["sequence"] = f"SCARED d9 {args.scared_frames}"
-            rows.append(r)
-            print(table([r]).splitlines()[-1], file=sys.stderr)
+        for spec in args.scared_frames:
+            tag = "" if spec == "0:100" else "_" + spec.replace(":", "_")
+            for feat in feats:
+                r = run_one(
+                    Path(args.scared),
+                    feat,
+                    work / "runs" / f"scared_d9{tag}_{feat}",
+                    spec,
+                    gt,
+                    args.preset,
+                    settings,
+                )
+                r["sequence"] = f"SCARED d9 {spec}"
+                rows.append(r)
+                print(table([r]).splitlines()[-1], file=sys.stderr)
     print(table(rows))
+    ratios = ratios_vs_sift(rows)
+    if ratios:
+        print(ratio_table(ratios))
     out = Path(args.json) if args.json else work / "tracker.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     meta = {
@@ -244,6 +292,7 @@ def main(argv: list[str] | None = None) -> int:
         "settings": settings,
         "model_dir": os.environ.get("RIDE_VO_MODEL_DIR"),
         "rows": rows,
+        "ratios_vs_sift": ratios,
     }
     out.write_text(json.dumps(meta, indent=2))
     print(f"[bench] wrote {out}", file=sys.stderr)
