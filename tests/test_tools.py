@@ -1,0 +1,85 @@
+"""Scripts in tools/: bench_tracker's pooled RIDE / SIFT ATE ratio (issue 6's target is
+stated in it) and plot_rotation's merge of several `eval rotation` runs."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+TOOLS = Path(__file__).resolve().parents[1] / "tools"
+
+
+def _load(name: str):
+    spec = importlib.util.spec_from_file_location(name, TOOLS / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def bench():
+    return _load("bench_tracker")
+
+
+def _row(seq, feat, sim3, se3):
+    return {"sequence": seq, "features": feat, "ate_sim3_mm": sim3, "ate_se3_mm": se3}
+
+
+def test_ratios_vs_sift_known_answer(bench):
+    rows = [
+        _row("a", "sift", 0.2, 0.4),
+        _row("a", "ride-t", 0.1, 0.4),
+        _row("b", "sift", 0.2, 0.4),
+        _row("b", "ride-t", 0.4, None),  # a run without SE(3) ATE: left out of that mean
+        _row("c", "ride-t", 0.3, 0.3),  # no SIFT run on c: no ratio
+    ]
+    r = bench.ratios_vs_sift(rows)
+    assert list(r) == ["ride-t"]
+    d = r["ride-t"]
+    assert d["sequences"] == ["a", "b"]
+    assert d["sim3"] == pytest.approx([0.5, 2.0])
+    assert d["sim3_geomean"] == pytest.approx(1.0)
+    assert d["se3"] == [pytest.approx(1.0), None]
+    assert d["se3_geomean"] == pytest.approx(1.0)
+    text = bench.ratio_table(r)
+    assert "| ride-t | geometric mean of 2 | 1.00 | 1.00 |" in text
+
+
+def test_ratios_vs_sift_without_sift(bench):
+    assert bench.ratios_vs_sift([_row("a", "orb", 0.1, 0.2)]) == {}
+
+
+def _rotation_json(path: Path, results: dict) -> Path:
+    path.write_text(json.dumps({"experiment": "rotation", "results": results}))
+    return path
+
+
+def _method(mma_by_angle: dict) -> dict:
+    return {
+        "per_angle": {str(float(a)): {"3.0": v} for a, v in mma_by_angle.items()},
+        "mma": {"3.0": sum(mma_by_angle.values()) / len(mma_by_angle)},
+    }
+
+
+def test_plot_rotation_merges_runs(tmp_path):
+    tool = _load("plot_rotation")
+    a = _rotation_json(
+        tmp_path / "a.json", {"x": _method({0: 1.0, 90: 0.5}), "sift": _method({0: 1.0, 90: 0.9})}
+    )
+    b = _rotation_json(
+        tmp_path / "b.json", {"y": _method({0: 1.0, 90: 0.2}), "sift": _method({0: 1.0, 90: 0.8})}
+    )
+    merged, notes = tool.merge([(p, tool.load_rotation_results(p)) for p in (a, b)])
+    assert list(merged) == ["x", "sift", "y"]
+    assert merged["sift"]["per_angle"][90.0][3.0] == 0.9  # the first run wins
+    assert len(notes) == 1 and "DIFFERS" in notes[0]
+    out = tmp_path / "curve.png"
+    assert tool.main([str(a), str(b), "-o", str(out)]) == 0
+    assert out.stat().st_size > 1000
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"experiment": "pose", "results": {}}))
+    with pytest.raises(SystemExit, match="not a results.json"):
+        tool.load_rotation_results(bad)
