@@ -54,10 +54,11 @@ def merge(runs: list[tuple[Path, dict]]) -> tuple[dict, list[str]]:
             if name not in merged:
                 merged[name] = r
                 continue
-            a = [merged[name]["per_angle"][k] for k in sorted(merged[name]["per_angle"])]
-            b = [r["per_angle"][k] for k in sorted(r["per_angle"])]
-            same = len(a) == len(b) and all(
-                np.allclose(list(x.values()), list(y.values())) for x, y in zip(a, b)
+            first, again = merged[name]["per_angle"], r["per_angle"]
+            same = first.keys() == again.keys() and all(
+                first[a].keys() == again[a].keys()
+                and np.allclose([first[a][e] for e in first[a]], [again[a][e] for e in first[a]])
+                for a in first
             )
             notes.append(f"{name} in {path}: {'same as' if same else 'DIFFERS from'} its first run")
     return merged, notes
