@@ -129,7 +129,9 @@ class RelativePose:
         return int(self.inliers.sum())
 
 
-def _usac_params(threshold_px: float, confidence: float, max_iters: int) -> cv2.UsacParams:
+def _usac_params(
+    threshold_px: float, confidence: float, max_iters: int, seed: int = 0
+) -> cv2.UsacParams:
     p = cv2.UsacParams()
     p.threshold = float(threshold_px)
     p.confidence = float(confidence)
@@ -141,7 +143,7 @@ def _usac_params(threshold_px: float, confidence: float, max_iters: int) -> cv2.
     p.loSampleSize = 14
     p.final_polisher = cv2.MAGSAC
     p.final_polisher_iterations = 10
-    p.randomGeneratorState = 0  # deterministic
+    p.randomGeneratorState = int(seed)  # deterministic for a given seed
     return p
 
 
@@ -224,11 +226,13 @@ def pnp_pose(
     confidence: float = 0.999,
     max_iters: int = 1000,
     refine: bool = True,
+    seed: int = 0,
 ) -> PnPResult:
     """Camera pose from 3D points (N,3, mm, reference frame) and their pixels (N,2).
 
     ``cv2.solvePnPRansac`` with USAC (MAGSAC scoring), then a Levenberg-Marquardt
-    refinement on the inliers. Returns ``T_cr`` (reference -> camera).
+    refinement on the inliers. Returns ``T_cr`` (reference -> camera). ``seed`` is
+    USAC's random state: the result is deterministic for a given seed.
     """
     X = np.ascontiguousarray(np.asarray(X_ref, dtype=np.float64).reshape(-1, 3))
     p = np.ascontiguousarray(np.asarray(pts, dtype=np.float64).reshape(-1, 2))
@@ -237,7 +241,7 @@ def pnp_pose(
     if n < 6:
         return fail
     K = np.asarray(K, dtype=np.float64)
-    params = _usac_params(threshold_px, confidence, max_iters)
+    params = _usac_params(threshold_px, confidence, max_iters, seed)
     try:
         ok, _, rvec, tvec, inl = cv2.solvePnPRansac(X, p, K, None, params=params)
     except cv2.error:

@@ -71,6 +71,9 @@ class TrackerConfig:
     ransac_max_iters: int = 1000
     pnp_threshold_px: float = 2.0
     pnp_max_iters: int = 1000
+    # USAC's random state for PnP: runs are deterministic for a seed; other seeds measure
+    # how much an accuracy figure owes to RANSAC's sampling
+    ransac_seed: int = 0
     check_max_rotation_deg: float = 5.0
     check_min_support: float = 0.8  # PnP's epipolar inliers / MAGSAC++'s
     # depth
@@ -430,6 +433,7 @@ class Tracker:
             cfg.pnp_threshold_px,
             cfg.ransac_confidence,
             cfg.pnp_max_iters,
+            seed=cfg.ransac_seed,
         )
         if not pnp.ok or pnp.n_inliers < cfg.min_inliers:
             res.reason = f"PnP {pnp.n_inliers} inliers of {int(has3d.sum())} 3D matches"

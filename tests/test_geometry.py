@@ -87,6 +87,19 @@ def test_pnp_recovers_metric_pose_and_agrees_with_essential():
     assert not g.check_poses(slight, rel, p0, p1, K).consistent
 
 
+def test_pnp_seed_is_deterministic_and_every_seed_recovers_the_pose():
+    X0, T10, _, p1, _ = _views()
+    runs = {
+        seed: g.pnp_pose(X0, p1, K, threshold_px=2.0, refine=False, seed=seed) for seed in (0, 1, 7)
+    }
+    again = g.pnp_pose(X0, p1, K, threshold_px=2.0, refine=False, seed=7)
+    assert np.array_equal(again.T_cr, runs[7].T_cr)
+    assert np.array_equal(again.inliers, runs[7].inliers)
+    for res in runs.values():
+        assert res.ok
+        assert np.linalg.norm(res.T_cr[:3, 3] - T10[:3, 3]) < 0.1  # mm
+
+
 def test_reprojection_and_parallax():
     X0, T10, p0, p1, _ = _views(noise=0.0, outliers=0.0)
     assert g.reprojection_errors(K, T10, X0, p1).max() < 1e-6
