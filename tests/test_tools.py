@@ -83,3 +83,46 @@ def test_plot_rotation_merges_runs(tmp_path):
     bad.write_text(json.dumps({"experiment": "pose", "results": {}}))
     with pytest.raises(SystemExit, match="not a results.json"):
         tool.load_rotation_results(bad)
+
+
+def _full_row(seq, feat, sim3, se3):
+    keys = ("posed", "frames", "keyframes", "segments", "lost_frames", "inliers_mean")
+    r = dict(_row(seq, feat, sim3, se3), **{k: 1 for k in keys})
+    r.update(ate_se3_pct_path=0.1, rpe_trans_pct=1.0, rpe_rot_deg=0.1, fps=1.0)
+    r.update(ms_per_frame={"features": 1.0}, non_feature_share=0.5)
+    return r
+
+
+def _bench_json(path: Path, rows: list[dict], settings: dict) -> str:
+    path.write_text(json.dumps({"rows": rows, "settings": settings, "model_dir": None}))
+    return str(path)
+
+
+def test_pool_merges_earlier_runs_and_refuses_duplicates(bench, tmp_path, capsys):
+    sift = _bench_json(
+        tmp_path / "sift.json",
+        [_full_row("s1", "sift", 0.2, 0.4), _full_row("s2", "sift", 0.1, 0.2)],
+        {},
+    )
+    ride = _bench_json(
+        tmp_path / "ride.json",
+        [_full_row("s1", "ride-t", 0.1, 0.4), _full_row("s2", "ride-t", 0.2, 0.2)],
+        {"input_size": 0},
+    )
+    out = tmp_path / "pooled.json"
+    assert bench.main(["--pool", sift, ride, "--json", str(out)]) == 0
+    d = json.loads(out.read_text())
+    assert d["pooled_from"] == [sift, ride]
+    assert d["ratios_vs_sift"]["ride-t"]["sim3"] == pytest.approx([0.5, 2.0])
+    assert d["ratios_vs_sift"]["ride-t"]["sim3_geomean"] == pytest.approx(1.0)
+    assert [r["settings"] for r in d["rows"]] == [{}, {}, {"input_size": 0}, {"input_size": 0}]
+    assert "| ride-t | geometric mean of 2 | 1.00 | 1.00 |" in capsys.readouterr().out
+    # the same run found in two files is ambiguous, unless one file's rows are filtered out
+    with pytest.raises(SystemExit, match="ride-t on s1 is in both"):
+        bench.main(["--pool", sift, ride, ride, "--json", str(out)])
+    assert bench.main(["--pool", f"{sift}:sift", ride, f"{ride}:orb", "--json", str(out)]) == 0
+    assert len(json.loads(out.read_text())["rows"]) == 4
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    with pytest.raises(SystemExit, match="not a benchmark JSON"):
+        bench.main(["--pool", str(bad), "--json", str(out)])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -15,10 +16,12 @@ from ride_vo.errors import InputError
 from ride_vo.tracker import (
     PRESETS,
     TrackerConfig,
+    _onnx_gpu,
     image_problem,
     load_config,
     parse_frames,
     preset,
+    resolve_features,
     track,
 )
 
@@ -117,8 +120,12 @@ def test_lost_tracking_starts_a_new_segment(tmp_path):
 
 
 def test_config_presets_files_and_frame_ranges(tmp_path):
-    assert set(PRESETS) >= {"default", "fast", "accurate"}
+    assert set(PRESETS) >= {"default", "fast", "accurate", "native"}
     assert preset("fast").refine is False
+    # native: learned features at the image's own size (the CPU default shrinks them to 320)
+    assert resolve_features(replace(preset("native"), features="ride-t"))[1] is None
+    on_cpu = 320 if not _onnx_gpu() else None
+    assert resolve_features(replace(preset("default"), features="ride-t"))[1] == on_cpu
     f = tmp_path / "cfg.json"
     f.write_text(json.dumps({"preset": "fast", "min_inliers": 33}))
     c = load_config(f)

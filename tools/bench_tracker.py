@@ -11,6 +11,7 @@ Sequences:
 Prints a Markdown table and writes every number to JSON.
 
     python tools/bench_tracker.py --features sift orb --frames 60 --json runs/bench/tracker.json
+    python tools/bench_tracker.py --pool runs/a.json runs/b.json --json runs/ab.json  # merge
     python tools/bench_tracker.py --features ride-t --synth --model-dir /tmp/m \
         --set ransac_threshold_px=2 pixel_sigma=2    # other weights, other tracker settings
 """
@@ -193,6 +194,62 @@ def ratio_table(ratios: dict) -> str:
     return "\n".join(lines)
 
 
+def pool_rows(paths: list[str]) -> list[dict]:
+    """The rows of several benchmark JSONs, each tagged with its file, settings and weights.
+
+    ``PATH:FEAT[,FEAT...]`` takes only those feature types' rows from PATH. A (features,
+    sequence) pair found twice is ambiguous and refused (SystemExit).
+    """
+    rows: list[dict] = []
+    seen: dict[tuple[str, str], str] = {}
+    for spec in paths:
+        path, only = spec, None
+        if not Path(spec).exists() and ":" in spec:
+            path, feats = spec.rsplit(":", 1)
+            only = set(feats.split(","))
+        try:
+            d = json.loads(Path(path).read_text())
+            file_rows = d["rows"]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise SystemExit(f"bench_tracker: {path}: not a benchmark JSON ({e})") from None
+        for r in file_rows:
+            if only is not None and r["features"] not in only:
+                continue
+            key = (r["features"], r["sequence"])
+            if key in seen:
+                raise SystemExit(
+                    f"bench_tracker: {key[0]} on {key[1]} is in both {seen[key]} and {path}"
+                )
+            seen[key] = path
+            rows.append(
+                dict(r, pooled_from=spec, settings=d.get("settings"), model_dir=d.get("model_dir"))
+            )
+    return rows
+
+
+def pool(paths: list[str], out: Path, argv: list[str] | None) -> int:
+    rows = pool_rows(paths)
+    print(table(rows))
+    ratios = ratios_vs_sift(rows)
+    if ratios:
+        print(ratio_table(ratios))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cmd = ["python", "tools/bench_tracker.py"] + (argv if argv is not None else sys.argv[1:])
+    out.write_text(
+        json.dumps(
+            {
+                "command": " ".join(cmd),
+                "pooled_from": paths,
+                "rows": rows,
+                "ratios_vs_sift": ratios,
+            },
+            indent=2,
+        )
+    )
+    print(f"[bench] wrote {out}", file=sys.stderr)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -234,7 +291,18 @@ def main(argv: list[str] | None = None) -> int:
         "--work", default=str(REPO / "runs" / "bench"), help="sequences and runs go here"
     )
     p.add_argument("--json", default=None, help="JSON output (default: WORK/tracker.json)")
+    p.add_argument(
+        "--pool",
+        nargs="+",
+        default=None,
+        metavar="JSON",
+        help="run nothing: merge the rows of earlier benchmark JSONs (e.g. deterministic SIFT "
+        "rows with new RIDE rows) into one table, ratio table and JSON; JSON:FEAT[,FEAT] "
+        "takes only those feature types from a file",
+    )
     args = p.parse_args(argv)
+    if args.pool:
+        return pool(args.pool, Path(args.json or Path(args.work) / "tracker.json"), argv)
     logging.basicConfig(level=logging.WARNING)
     settings = parse_settings(args.set)
     if args.model_dir:

@@ -28,7 +28,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="START:END[:STEP], 0-based, END exclusive; STEP keeps every STEP-th frame (default: all)",
     )
     p.add_argument("--config", help="JSON/YAML file of tracker settings (may name a 'preset')")
-    p.add_argument("--preset", help="named preset: default, fast, accurate")
+    p.add_argument(
+        "--preset",
+        help="named preset: default, fast, accurate, native (learned features at full size)",
+    )
     p.add_argument("--ground-truth", help="TUM file of ground truth overriding the sequence's own")
     p.add_argument("--no-record", action="store_true", help="do not write run.rrd")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or report")
