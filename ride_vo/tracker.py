@@ -71,6 +71,11 @@ class TrackerConfig:
     ransac_max_iters: int = 1000
     pnp_threshold_px: float = 2.0
     pnp_max_iters: int = 1000
+    # a PnP that fails within pnp_max_iters is tried once more with this many iterations
+    # (0: no retry). SCARED d9 frame 98 against the keyframe at frame 92 (a third of the frame
+    # rate, ride-t at full size) has 60 PnP inliers of 572: 1,000 iterations missed them for
+    # one of six seeds, and the run lost track; 5,000 found them for all six
+    pnp_retry_iters: int = 10000
     # USAC's random state for PnP: runs are deterministic for a seed; other seeds measure
     # how much an accuracy figure owes to RANSAC's sampling
     ransac_seed: int = 0
@@ -369,6 +374,7 @@ class Tracker:
         self.segments: list[dict[str, Any]] = []
         self.check_failures = 0
         self.recoveries = 0
+        self.pnp_retries = 0
         self.depth_stats: list[dict[str, float]] = []
         self.ba_stats: list[dict[str, float]] = []
         self.last_T_wc: np.ndarray | None = None
@@ -439,6 +445,19 @@ class Tracker:
             cfg.pnp_max_iters,
             seed=cfg.ransac_seed,
         )
+        if (not pnp.ok or pnp.n_inliers < cfg.min_inliers) and (
+            cfg.pnp_retry_iters > cfg.pnp_max_iters and has3d.sum() >= cfg.min_inliers
+        ):
+            self.pnp_retries += 1
+            pnp = geo.pnp_pose(
+                X[has3d],
+                p_c[has3d],
+                self.K,
+                cfg.pnp_threshold_px,
+                cfg.ransac_confidence,
+                cfg.pnp_retry_iters,
+                seed=cfg.ransac_seed,
+            )
         if not pnp.ok or pnp.n_inliers < cfg.min_inliers:
             res.reason = f"PnP {pnp.n_inliers} inliers of {int(has3d.sum())} 3D matches"
             return res
@@ -907,6 +926,7 @@ class Tracker:
                 {"frame": r.index, "reason": r.reason} for r in fr if r.status == "skipped"
             ],
             "recoveries_on_older_keyframes": self.recoveries,
+            "pnp_retries": self.pnp_retries,
             "pose_check_failures": self.check_failures,
             "inliers": {
                 "mean": float(inl.mean()) if inl.size else 0.0,

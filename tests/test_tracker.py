@@ -262,3 +262,31 @@ def test_auto_features_follow_the_machine(tmp_path, monkeypatch):
     monkeypatch.setattr(tr, "_onnx_gpu", lambda: True)
     assert tr.resolve_features(TrackerConfig())[:2] == ("ride", None)  # GPU: full size
     assert tr.resolve_features(TrackerConfig(features="ride-t"))[:2] == ("ride-t", None)
+
+
+def test_a_pnp_that_misses_within_its_budget_is_retried_before_tracking_is_lost(
+    tmp_path, monkeypatch
+):
+    from ride_vo import tracker as trk
+
+    root, _ = make_sequence(tmp_path / "seq", n_frames=4)
+    real = trk.geo.pnp_pose
+    budgets = []
+
+    def unlucky(*args, **kw):  # RANSAC that finds nothing within the normal budget
+        budget = args[5]
+        budgets.append(budget)
+        res = real(*args, **kw)
+        if budget <= 1000:
+            res = trk.geo.PnPResult(True, res.T_cr, np.zeros_like(res.inliers))
+        return res
+
+    monkeypatch.setattr(trk.geo, "pnp_pose", unlucky)
+    cfg = TrackerConfig(features="orb", record=False)
+    res = track(open_sequence(root), cfg, tmp_path / "retried")
+    s = res.summary
+    assert s["n_segments"] == 1 and s["tracking_losses"] == 0 and s["frames_posed"] == 4
+    assert s["pnp_retries"] == 3 and budgets.count(cfg.pnp_retry_iters) == 3
+    # without the retry, every frame after the first is lost
+    res = track(open_sequence(root), replace(cfg, pnp_retry_iters=0), tmp_path / "no_retry")
+    assert res.summary["pnp_retries"] == 0 and res.summary["tracking_losses"] >= 1
