@@ -248,11 +248,10 @@ def resolve_features(cfg: TrackerConfig) -> tuple[str, int | None, str]:
     if name == "auto":
         if gpu and default_model_path("ride").is_file():
             name = "ride"
-            note = f"auto: ride ({default_model_path('ride')}) at full size on the GPU"
+            note = f"auto: ride ({default_model_path('ride')})"
         elif default_model_path("ride-t").is_file():
             name = "ride-t"
-            where = "full size on the GPU" if gpu else "reduced input size on the CPU"
-            note = f"auto: ride-t ({default_model_path('ride-t')}) at {where}"
+            note = f"auto: ride-t ({default_model_path('ride-t')})"
         else:
             name = "sift"
             note = f"auto: {default_model_path('ride-t')} not found, fell back to sift"
@@ -261,6 +260,9 @@ def resolve_features(cfg: TrackerConfig) -> tuple[str, int | None, str]:
         size = 320  # ride-t at 320 px: ~1.8 s/frame on the 2-core CPU (400 px: ~3.6 s)
     if size == 0:  # asked for the native size
         size = None
+    if name in LEARNED and note.startswith("auto: "):
+        where = "full size" if size is None else f"{size} px input"
+        note += f" at {where} on the {'GPU' if gpu else 'CPU'}"
     return name, size, note
 
 

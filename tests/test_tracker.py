@@ -259,8 +259,12 @@ def test_auto_features_follow_the_machine(tmp_path, monkeypatch):
     assert tr.resolve_features(TrackerConfig())[:2] == ("ride-t", 320)  # CPU: reduced size
     assert tr.resolve_features(TrackerConfig(input_size=480))[:2] == ("ride-t", 480)
     assert tr.resolve_features(TrackerConfig(input_size=0))[:2] == ("ride-t", None)  # native
+    # the report's note says the size that is used
+    assert tr.resolve_features(TrackerConfig())[2].endswith("at 320 px input on the CPU")
+    assert tr.resolve_features(preset("native"))[2].endswith("at full size on the CPU")
     monkeypatch.setattr(tr, "_onnx_gpu", lambda: True)
     assert tr.resolve_features(TrackerConfig())[:2] == ("ride", None)  # GPU: full size
+    assert tr.resolve_features(TrackerConfig())[2].endswith("at full size on the GPU")
     assert tr.resolve_features(TrackerConfig(features="ride-t"))[:2] == ("ride-t", None)
 
 
