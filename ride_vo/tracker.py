@@ -438,28 +438,25 @@ class Tracker:
         p_c = f.keypoints[m[:, 1]].astype(np.float64)
         X = kf.points_cam[m[:, 0]]
         has3d = np.isfinite(X[:, 2])
-        pnp = geo.pnp_pose(
-            X[has3d],
-            p_c[has3d],
-            self.K,
-            cfg.pnp_threshold_px,
-            cfg.ransac_confidence,
-            cfg.pnp_max_iters,
-            seed=cfg.ransac_seed,
-        )
-        if (not pnp.ok or pnp.n_inliers < cfg.min_inliers) and (
-            cfg.pnp_retry_iters > cfg.pnp_max_iters and has3d.sum() >= cfg.min_inliers
-        ):
-            self.pnp_retries += 1
+        # the normal budget, then (where it failed) one retry with the larger one
+        budgets = [cfg.pnp_max_iters]
+        if cfg.pnp_retry_iters > cfg.pnp_max_iters and has3d.sum() >= cfg.min_inliers:
+            budgets.append(cfg.pnp_retry_iters)
+        X3, p3 = X[has3d], p_c[has3d]
+        for attempt, iters in enumerate(budgets):
+            if attempt:
+                self.pnp_retries += 1
             pnp = geo.pnp_pose(
-                X[has3d],
-                p_c[has3d],
+                X3,
+                p3,
                 self.K,
                 cfg.pnp_threshold_px,
                 cfg.ransac_confidence,
-                cfg.pnp_retry_iters,
+                iters,
                 seed=cfg.ransac_seed,
             )
+            if pnp.ok and pnp.n_inliers >= cfg.min_inliers:
+                break
         if not pnp.ok or pnp.n_inliers < cfg.min_inliers:
             res.reason = f"PnP {pnp.n_inliers} inliers of {int(has3d.sum())} 3D matches"
             return res
