@@ -75,10 +75,9 @@ class FrameSource:
         if frame is None or err or frame.left is None:
             inp.skip = str(err or "no image")
             return inp
-        if frame.right is not None:
-            inp.left_r, inp.right_r = self.rect.rectify_pair(frame.left, frame.right)
-        else:
-            inp.left_r = self.rect.rectify_left(frame.left)
+        inp.left_r = self.rect.rectify_left(frame.left)
+        if frame.right is not None:  # rectified when a keyframe needs it (stereo depth)
+            inp.right_raw, inp.rectify_right = frame.right, self.rect.rectify_right
         inp.gray = to_gray(inp.left_r)
         inp.problem = image_problem(inp.gray, self.cfg)
         t2 = time.perf_counter()

@@ -72,8 +72,11 @@ class Map:
 
     # -- keyframes -------------------------------------------------------------------------
 
-    def keypoint_depth(self, inp: FrameInput, f: Features) -> tuple[np.ndarray, float]:
-        """Z-depth (N,) mm at the keypoints, and the dense coverage used."""
+    def keypoint_depth(
+        self, inp: FrameInput, f: Features, times: dict[str, float] | None = None
+    ) -> tuple[np.ndarray, float]:
+        """Z-depth (N,) mm at the keypoints, and the dense coverage used. The right image
+        is rectified here, on demand (its time goes to ``times["rectify"]``)."""
         from ride_vo.stereo_depth import keypoint_depth_sgbm, keypoint_depth_sparse, sample_map
 
         src = self.cfg.depth
@@ -84,12 +87,16 @@ class Map:
             return sample_map(d, pts), float(np.isfinite(d).mean())
         if src == "dataset":
             return np.full(len(f), np.nan), 0.0
-        if inp.right_r is None:
+        t0 = time.perf_counter()
+        right_r = inp.rectified_right()
+        if times is not None:
+            add_ms(times, "rectify", t0, time.perf_counter())
+        if right_r is None:
             return np.full(len(f), np.nan), 0.0
         if src == "sparse":
             if self._right_extractor is None:  # its own instance: intake may run in a thread
                 self._right_extractor = self._right_extractor_factory()
-            fr = self._right_extractor(inp.right_r)
+            fr = self._right_extractor(right_r)
             z = keypoint_depth_sparse(
                 f,
                 fr,
@@ -100,7 +107,7 @@ class Map:
             )
             return z, float(np.isfinite(z).mean())
         return keypoint_depth_sgbm(
-            inp.left_r, inp.right_r, pts, self.K[0, 0], self.baseline, self.stereo_cfg
+            inp.left_r, right_r, pts, self.K[0, 0], self.baseline, self.stereo_cfg
         )
 
     def make_keyframe(
@@ -115,9 +122,13 @@ class Map:
         f = inp.features
         assert f is not None and inp.left_r is not None
         t0 = time.perf_counter()
-        z, coverage = self.keypoint_depth(inp, f)
+        sub: dict[str, float] = {}
+        z, coverage = self.keypoint_depth(inp, f, sub)
         t1 = time.perf_counter()
         add_ms(times, "depth", t0, t1)
+        for stage, ms in sub.items():  # the right image's rectification, not depth
+            times[stage] = times.get(stage, 0.0) + ms
+            times["depth"] -= ms
         try:
             return self._keyframe_from_depth(inp, f, z, coverage, T_wc, tracked)
         finally:

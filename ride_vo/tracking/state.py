@@ -7,6 +7,7 @@ pose (:class:`Tracked`) -> keyframe decision -> :class:`Keyframe` (the map) ->
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,19 +24,30 @@ class FrameInput:
 
     ``skip``: why the frame has no usable image ('' when it has one): unreadable or missing
     image (status 'skipped'); ``problem``: an image check that failed (black, blurred;
-    status 'lost'). ``features`` is None for either."""
+    status 'lost'). ``features`` is None for either.
+
+    The right image is rectified on demand (:meth:`rectified_right`): only keyframes need
+    it (stereo depth), so a tracked frame skips that remap."""
 
     index: int
     frame: Any = None  # the dataset's Frame (depth_mm, T_wc, timestamp)
     timestamp: float = float("nan")
     left_r: np.ndarray | None = None
-    right_r: np.ndarray | None = None
+    right_raw: np.ndarray | None = None  # the raw right image, None for a monocular frame
+    rectify_right: Callable[[np.ndarray], np.ndarray] | None = None
     gray: np.ndarray | None = None
     features: Features | None = None
     skip: str = ""
     problem: str = ""
     error: str = ""  # an exception in intake (the frame is recorded as lost)
     times_ms: dict[str, float] = field(default_factory=dict)
+    _right_r: np.ndarray | None = field(default=None, repr=False)
+
+    def rectified_right(self) -> np.ndarray | None:
+        """The rectified right image (computed once, on the first call), or None."""
+        if self._right_r is None and self.right_raw is not None and self.rectify_right:
+            self._right_r = self.rectify_right(self.right_raw)
+        return self._right_r
 
 
 @dataclass
