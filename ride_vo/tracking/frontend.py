@@ -3,11 +3,15 @@
 The pose is USAC PnP on the keyframe's 3D points (retried once with a larger budget when it
 fails), checked against MAGSAC++'s essential matrix. After a failure against the current
 keyframe the last few keyframes of the segment are tried (recovery).
+
+The essential matrix does not depend on the PnP pose, so it is estimated on a worker thread
+while PnP runs (OpenCV releases the GIL): the same results, in the time of the longer one.
 """
 
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -28,6 +32,13 @@ class FrontEnd:
         self.match_method, self.match_opts = match_method, match_opts
         self.pnp_retries = 0
         self.recoveries = 0
+        self._pool: ThreadPoolExecutor | None = None
+
+    def close(self) -> None:
+        """Stop the worker thread (a later call starts a new one)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
 
     def match(self, f0: Features, f1: Features) -> np.ndarray:
         from ride_vo.matching import gms_filter, match
@@ -82,6 +93,17 @@ class FrontEnd:
         if cfg.pnp_retry_iters > cfg.pnp_max_iters and has3d.sum() >= cfg.min_inliers:
             budgets.append(cfg.pnp_retry_iters)
         X3, p3 = X[has3d], p_c[has3d]
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix="ride-vo-essential")
+        rel_future = self._pool.submit(
+            geo.essential_pose,
+            p_kf,
+            p_c,
+            self.K,
+            cfg.ransac_threshold_px,
+            cfg.ransac_confidence,
+            cfg.ransac_max_iters,
+        )
         for attempt, iters in enumerate(budgets):
             if attempt:
                 self.pnp_retries += 1
@@ -93,17 +115,16 @@ class FrontEnd:
                 cfg.ransac_confidence,
                 iters,
                 seed=cfg.ransac_seed,
+                lo_iterations=cfg.pnp_lo_iterations,
             )
             if pnp.ok and pnp.n_inliers >= cfg.min_inliers:
                 break
+        rel = rel_future.result()
         if not pnp.ok or pnp.n_inliers < cfg.min_inliers:
             res.reason = f"PnP {pnp.n_inliers} inliers of {int(has3d.sum())} 3D matches"
             return res
         inl = np.zeros(len(m), bool)
         inl[np.flatnonzero(has3d)[pnp.inliers]] = True
-        rel = geo.essential_pose(
-            p_kf, p_c, self.K, cfg.ransac_threshold_px, cfg.ransac_confidence, cfg.ransac_max_iters
-        )
         chk = geo.check_poses(
             pnp.T_cr,
             rel,

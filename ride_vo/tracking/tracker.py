@@ -378,6 +378,7 @@ class Tracker:
             bar.close()
             self._feed = None
             feed.close()  # stops the worker
+            self.frontend.close()
             try:
                 self.observers[1][1].on_finish(self)
             finally:
