@@ -130,7 +130,7 @@ class RelativePose:
 
 
 def _usac_params(
-    threshold_px: float, confidence: float, max_iters: int, seed: int = 0
+    threshold_px: float, confidence: float, max_iters: int, seed: int = 0, lo_iterations: int = 10
 ) -> cv2.UsacParams:
     p = cv2.UsacParams()
     p.threshold = float(threshold_px)
@@ -138,8 +138,9 @@ def _usac_params(
     p.maxIterations = int(max_iters)
     p.sampler = cv2.SAMPLING_UNIFORM
     p.score = cv2.SCORE_METHOD_MAGSAC
-    p.loMethod = cv2.LOCAL_OPTIM_SIGMA
-    p.loIterations = 10
+    # sigma-consensus local optimisation of each new best model; 0: none
+    p.loMethod = cv2.LOCAL_OPTIM_SIGMA if lo_iterations > 0 else cv2.LOCAL_OPTIM_NULL
+    p.loIterations = max(int(lo_iterations), 1)
     p.loSampleSize = 14
     p.final_polisher = cv2.MAGSAC
     p.final_polisher_iterations = 10
@@ -227,10 +228,12 @@ def pnp_pose(
     max_iters: int = 1000,
     refine: bool = True,
     seed: int = 0,
+    lo_iterations: int = 10,
 ) -> PnPResult:
     """Camera pose from 3D points (N,3, mm, reference frame) and their pixels (N,2).
 
-    ``cv2.solvePnPRansac`` with USAC (MAGSAC scoring), then a Levenberg-Marquardt
+    ``cv2.solvePnPRansac`` with USAC (MAGSAC scoring; ``lo_iterations`` of sigma-consensus
+    local optimisation per new best model, 0 for none), then a Levenberg-Marquardt
     refinement on the inliers. Returns ``T_cr`` (reference -> camera). ``seed`` is
     USAC's random state: the result is deterministic for a given seed.
     """
@@ -241,7 +244,7 @@ def pnp_pose(
     if n < 6:
         return fail
     K = np.asarray(K, dtype=np.float64)
-    params = _usac_params(threshold_px, confidence, max_iters, seed)
+    params = _usac_params(threshold_px, confidence, max_iters, seed, lo_iterations)
     try:
         ok, _, rvec, tvec, inl = cv2.solvePnPRansac(X, p, K, None, params=params)
     except cv2.error:

@@ -38,6 +38,9 @@ class TrackerConfig:
     ransac_max_iters: int = 1000
     pnp_threshold_px: float = 2.0
     pnp_max_iters: int = 1000
+    # USAC's sigma-consensus local optimisation in PnP, iterations per new best model (0:
+    # none; the pose is refined by Levenberg-Marquardt on the inliers either way)
+    pnp_lo_iterations: int = 10
     # a PnP that fails within pnp_max_iters is tried once more with this many iterations
     # (0: no retry). SCARED d9 frame 98 against the keyframe at frame 92 (a third of the frame
     # rate, ride-t at full size) has 60 PnP inliers of 572: 1,000 iterations missed them for
