@@ -62,6 +62,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "will see them (default 320, the tracker's CPU input size; 0: native)",
     )
     p.add_argument(
+        "--no-sparse-head",
+        dest="sparse_head",
+        action="store_false",
+        help="do not write the trunk/head split (<name>.trunk.onnx + <name>.head.onnx) that "
+        "lets the extractor run the descriptor head at the kept keypoints only (same "
+        "outputs, ~10 %% less CPU for ride-t). A CHECKPOINT ending in .onnx is split as is "
+        "unless this is given",
+    )
+    p.add_argument(
         "--info",
         action="store_true",
         help="print parameter counts and MACs of every configuration and exit",
@@ -79,13 +88,18 @@ def main(args: argparse.Namespace) -> int:
     if (args.checkpoint is None) == (args.random is None):
         raise InputError("export: give either a CHECKPOINT or --random CONFIG")
     if args.checkpoint is not None and str(args.checkpoint).endswith(".onnx"):
-        if args.int8 is None:
-            raise InputError("export: an .onnx input is only for --int8 (quantising it)")
+        if args.int8 is None and not args.sparse_head:
+            raise InputError(
+                "export: an .onnx input is only for --int8 (quantising it) or splitting it"
+            )
         src = Path(args.checkpoint)
         if not src.is_file():
             raise InputError(f"export: {src}: no such file")
-        out = quantize_model(src, args, Path(args.output) if args.output else None)
-        print(f"wrote {out} and {out.with_suffix('.json')}")
+        if args.sparse_head and args.output is None:
+            split_model(src)
+        if args.int8 is not None:
+            out = quantize_model(src, args, Path(args.output) if args.output else None)
+            print(f"wrote {out} and {out.with_suffix('.json')}")
         return 0
     if args.opset < 17:
         raise InputError(f"export: --opset {args.opset} is too old (need >= 17)")
@@ -107,6 +121,7 @@ def main(args: argparse.Namespace) -> int:
             opset=args.opset,
             mean=args.mean,
             std=args.std,
+            sparse_head=args.sparse_head,
         )
     else:
         model = ex.load_checkpoint(args.checkpoint)
@@ -120,12 +135,35 @@ def main(args: argparse.Namespace) -> int:
             mean=args.mean,
             std=args.std,
             training=info,
+            sparse_head=args.sparse_head,
         )
     print(f"wrote {out} and {ex.sidecar_path(out)}")
     if args.int8 is not None:
         q = quantize_model(out, args, None)
         print(f"wrote {q} and {q.with_suffix('.json')}")
     return 0
+
+
+def split_model(src: Path) -> bool:
+    """Write the trunk/head split of the raw-layout ONNX ``src`` (see
+    :mod:`ride_vo.ride.onnx_split`); False (and a note) where it cannot be split."""
+    import json
+
+    from ride_vo.ride.onnx_split import head_path, split_descriptor_head, trunk_path
+
+    t = trunk_path(src)
+    for stale in (t, t.with_suffix(".json"), head_path(src)):
+        stale.unlink(missing_ok=True)
+    try:
+        meta = json.loads(src.with_suffix(".json").read_text())
+        if meta.get("precision") == "int8":
+            raise ValueError("a quantised graph is split by quantising its fp32 trunk")
+        t, h = split_descriptor_head(src)
+    except (ValueError, OSError) as exc:
+        print(f"note: {src} not split into trunk + head ({exc})")
+        return False
+    print(f"wrote {t}, {t.with_suffix('.json')} and {h}")
+    return True
 
 
 def int8_path(fp32_path: Path) -> Path:

@@ -261,6 +261,24 @@ def make_session(model_path: str | Path, threads: int | None = None, providers: 
         raise InputError(f"model {model_path}: onnxruntime cannot load it ({exc})") from None
 
 
+def sparse_head_split(model_path: Path) -> Path | None:
+    """``<stem>.trunk.onnx`` beside ``model_path`` when it was split from this very file
+    (its sidecar's ``split_from_sha256``, see :mod:`ride_vo.ride.onnx_split`), else None."""
+    import hashlib
+
+    trunk = model_path.with_name(model_path.stem + ".trunk.onnx")
+    side = trunk.with_suffix(".json")
+    if not (trunk.is_file() and side.is_file() and model_path.is_file()):
+        return None
+    try:
+        want = json.loads(side.read_text()).get("split_from_sha256")
+    except json.JSONDecodeError:
+        return None
+    if want != hashlib.sha256(model_path.read_bytes()).hexdigest():
+        return None
+    return trunk
+
+
 PRECISIONS = ("fp32", "int8")
 
 
@@ -293,6 +311,11 @@ class RideExtractor:
     onnxruntime intra-op threads. providers: onnxruntime providers (default CUDA when
     available, else CPU). precision: ``"fp32"`` or ``"int8"`` (the statically quantised
     ``<name>.int8.onnx`` beside ``model_path``, see :func:`precision_path`).
+    sparse_head: where ``<file>.trunk.onnx`` sits beside the chosen model file (written by
+    ``ride-vo export --sparse-head``, :mod:`ride_vo.ride.onnx_split`), run that trunk
+    densely and the descriptor head only at the kept keypoints (``<name>.head.onnx``):
+    the same outputs to float rounding, without the head's dense cost (15 % of ride-t's
+    MACs). False: the single dense graph.
     alignment: ``"argmax"`` (default: roll by the histogram's argmax, the paper's inference) or ``"continuous"`` (:func:`align_sparse`). A sidecar's "dense"
     layout is accepted too, with argmax alignment only: its graph outputs descriptors
     already aligned by the argmax, not the raw fields a continuous shift needs.
@@ -311,19 +334,30 @@ class RideExtractor:
         providers: list[str] | None = None,
         alignment: str = "argmax",
         precision: str = "fp32",
+        sparse_head: bool = True,
     ) -> None:
-        self.model_path = precision_path(Path(model_path), precision)
+        path = precision_path(Path(model_path), precision)
+        if sparse_head and not path.name.endswith(".trunk.onnx"):
+            path = sparse_head_split(path) or path
+        self.model_path = path
         self.precision = precision
         self.meta = read_sidecar(self.model_path)
         if alignment not in ALIGNMENTS:
             raise InputError(f"alignment {alignment!r}: choose from {', '.join(ALIGNMENTS)}")
-        if alignment == "continuous" and "desc_raw" not in self.meta["outputs"]:
+        raw_layout = "desc_raw" in self.meta["outputs"] or "trunk" in self.meta["outputs"]
+        if alignment == "continuous" and not raw_layout:
             raise InputError(
                 f"model {self.model_path}: alignment 'continuous' needs the raw output layout "
                 "(this graph outputs argmax-aligned descriptors; re-export with the raw layout)"
             )
         self.alignment = alignment
         self.session = make_session(self.model_path, threads, providers)
+        self.head_session = None
+        if "trunk" in self.meta["outputs"]:
+            # one thread: a small batched GEMM, and no idle pool threads to spin
+            head = self.model_path.with_name(str(self.meta.get("head_model", "")))
+            self.head_session = make_session(head, 1, providers)
+            self.head_kernel = int(self.meta.get("head_kernel", 5))
         self.max_keypoints = int(max_keypoints)
         self.input_size = input_size
         self.nms_radius = int(nms_radius)
@@ -380,6 +414,19 @@ class RideExtractor:
     def run_network(self, x: np.ndarray) -> list[np.ndarray]:
         return self.session.run(None, {"image": x})
 
+    def sparse_descriptors(self, trunk: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """Raw descriptor fields (N, C_D*G) at score-map pixels (rows, cols) from the trunk
+        features [C, H'+k-1, W'+k-1]: the head graph on each pixel's k x k trunk window
+        (the dense graph's head at those pixels, to float rounding)."""
+        k = self.head_kernel
+        n_out = self.descriptor_dim
+        if len(rows) == 0:
+            return np.zeros((0, n_out), np.float32)
+        win = np.lib.stride_tricks.sliding_window_view(trunk, (k, k), axis=(1, 2))
+        patches = np.ascontiguousarray(win[:, rows, cols].transpose(1, 0, 2, 3))  # N, C, k, k
+        out = self.head_session.run(None, {"patches": patches})[0]
+        return out.reshape(len(rows), -1)
+
     def __call__(self, image: np.ndarray) -> Features:
         x, image_size, net_size = self.preprocess(image)
         outs = dict(zip(self.outputs, self.run_network(x)))
@@ -387,8 +434,11 @@ class RideExtractor:
         rows, cols, vals = select_keypoints(
             score, self.max_keypoints, self.nms_radius, self.border_margin, self.score_threshold
         )
-        if "desc_raw" in outs:
-            raw = outs["desc_raw"][0][:, rows, cols].T  # (N, D)
+        if "desc_raw" in outs or "trunk" in outs:
+            if "trunk" in outs:
+                raw = self.sparse_descriptors(outs["trunk"][0], rows, cols)
+            else:
+                raw = outs["desc_raw"][0][:, rows, cols].T  # (N, D)
             if self.equivariant:
                 orient, desc = align_sparse(raw, self.group_order, self.alignment)
             else:

@@ -272,6 +272,7 @@ def export_onnx(
     std: float = 1.0,
     training: dict | None = None,
     sample_size: tuple[int, int] = (96, 80),
+    sparse_head: bool = True,
 ) -> Path:
     """Write ``out_path`` (one ONNX file, dynamic B, H, W) and its JSON sidecar.
 
@@ -279,7 +280,8 @@ def export_onnx(
     layout: "raw" or "dense" (see the module docstring). mean/std: input normalisation
     after /255 (the network must have been trained with the same). training: extra info
     for the sidecar (merged over the checkpoint's ``info``). sample_size: (w, h) of the
-    tracing input; any size >= 2*border+1 works at run time.
+    tracing input; any size >= 2*border+1 works at run time. sparse_head: for the raw
+    layout, also write the trunk/head split (:func:`write_sparse_head`).
     """
     if layout not in OUTPUT_LAYOUTS:
         raise ValueError(f"layout must be one of {sorted(OUTPUT_LAYOUTS)}, not {layout!r}")
@@ -311,7 +313,26 @@ def export_onnx(
         )
     side = sidecar_dict(cfg, layout, mean, std, info, opset)
     sidecar_path(out_path).write_text(json.dumps(side, indent=2) + "\n")
+    if sparse_head and layout == "raw":
+        write_sparse_head(out_path)
     return out_path
+
+
+def write_sparse_head(out_path: Path) -> bool:
+    """Split a raw-layout export into ``<stem>.trunk.onnx`` + ``<stem>.head.onnx``
+    (:mod:`ride_vo.ride.onnx_split`; the extractor then runs the descriptor head at the
+    kept keypoints only); a split left from an earlier export of that path is removed
+    first. False where the graph has no Conv -> Relu -> Conv descriptor head to split."""
+    from ride_vo.ride.onnx_split import head_path, split_descriptor_head, trunk_path
+
+    t = trunk_path(out_path)
+    for stale in (t, t.with_suffix(".json"), head_path(out_path)):
+        stale.unlink(missing_ok=True)
+    try:
+        split_descriptor_head(out_path)
+    except ValueError:
+        return False
+    return True
 
 
 def export_random(config: str | RideConfig, out_path: str | Path, seed: int = 0, **kw: Any) -> Path:

@@ -1,0 +1,89 @@
+"""The trunk/head split (ride_vo.ride.onnx_split): the descriptor head run at the kept
+keypoints only gives the dense graph's features."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from ride_vo.features import packaged_model_dir
+from ride_vo.features.ride import RideExtractor, sparse_head_split
+
+SHIPPED = packaged_model_dir() / "ride-t.onnx"
+
+
+def _pair(path: Path, **kw):
+    dense = RideExtractor(path, sparse_head=False, threads=1, **kw)
+    sparse = RideExtractor(path, threads=1, **kw)
+    return dense, sparse
+
+
+def _assert_same(fa, fb):
+    assert np.array_equal(fa.keypoints, fb.keypoints)
+    assert np.abs(fa.scores - fb.scores).max(initial=0) <= 1e-5
+    assert np.abs(fa.descriptors - fb.descriptors).max(initial=0) <= 1e-5
+    assert np.allclose(fa.orientations, fb.orientations, atol=1e-3, equal_nan=True)
+
+
+def test_shipped_split_is_current_and_used():
+    trunk = sparse_head_split(SHIPPED)
+    assert trunk is not None and trunk.name == "ride-t.trunk.onnx"
+    ex = RideExtractor(SHIPPED)
+    assert ex.model_path == trunk and ex.head_session is not None
+    assert RideExtractor(SHIPPED, sparse_head=False).model_path == SHIPPED
+
+
+@pytest.mark.parametrize("alignment", ["argmax", "continuous"])
+def test_shipped_split_matches_dense_graph_on_a_real_frame(scared_d9, alignment):
+    img = cv2.imread(str(sorted((scared_d9 / "left").iterdir())[0]))
+    dense, sparse = _pair(
+        SHIPPED, max_keypoints=2000, input_size=320, nms_radius=2, alignment=alignment
+    )
+    fa, fb = dense(img), sparse(img)
+    assert len(fa.keypoints) > 500
+    _assert_same(fa, fb)
+
+
+def test_export_writes_split_and_a_stale_split_is_ignored(tmp_path):
+    pytest.importorskip("torch")
+    from ride_vo.ride import export as ex
+
+    p = tmp_path / "ride-tiny.onnx"
+    ex.export_random("ride-tiny", p, seed=0)
+    assert (tmp_path / "ride-tiny.trunk.onnx").is_file()
+    assert (tmp_path / "ride-tiny.head.onnx").is_file()
+    side = json.loads((tmp_path / "ride-tiny.trunk.json").read_text())
+    assert side["outputs"] == ["score", "trunk"] and side["head_model"] == "ride-tiny.head.onnx"
+    rng = np.random.default_rng(0)
+    img = cv2.GaussianBlur(rng.integers(0, 256, (96, 112), dtype=np.uint8), (0, 0), 2.0)
+    for kw in ({}, {"max_keypoints": 50, "nms_radius": 1}):
+        _assert_same(*(e(img) for e in _pair(p, **kw)))
+    # no keypoints at all: an empty descriptor array of the right width
+    f = RideExtractor(p, score_threshold=1.0)(img)
+    assert f.descriptors.shape == (0, 16) and len(f.keypoints) == 0
+    # the dense file replaced behind the split's back: the split is not used
+    shutil.copy(p, tmp_path / "keep.onnx")
+    ex.export_random("ride-tiny", tmp_path / "other.onnx", seed=1, sparse_head=False)
+    shutil.copy(tmp_path / "other.onnx", p)
+    assert sparse_head_split(p) is None
+    assert RideExtractor(p).model_path == p
+    # re-exporting rewrites it
+    ex.export_random("ride-tiny", p, seed=1)
+    assert sparse_head_split(p) == tmp_path / "ride-tiny.trunk.onnx"
+
+
+def test_cli_splits_an_onnx_file(tmp_path, capsys):
+    pytest.importorskip("onnx")
+    from ride_vo.cli import main as cli_main
+
+    for name in ("ride-t.onnx", "ride-t.json"):
+        shutil.copy(SHIPPED.with_name(name), tmp_path / name)
+    assert cli_main(["export", str(tmp_path / "ride-t.onnx")]) == 0
+    assert "ride-t.trunk.onnx" in capsys.readouterr().out
+    assert sparse_head_split(tmp_path / "ride-t.onnx") == tmp_path / "ride-t.trunk.onnx"
+    assert (tmp_path / "ride-t.head.onnx").is_file()
