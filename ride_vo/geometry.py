@@ -89,6 +89,30 @@ def backproject(K: np.ndarray, pts: np.ndarray, depth: np.ndarray) -> np.ndarray
     return np.stack([x, y, z], axis=1)
 
 
+def predict_keypoints(
+    K: np.ndarray, pts: np.ndarray, X_ref: np.ndarray, T_cr: np.ndarray
+) -> np.ndarray:
+    """Where a reference view's keypoints ``pts`` (N,2) appear in a camera at ``T_cr``
+    (reference -> camera): those with a 3D point ``X_ref`` (N,3 mm, NaN rows unknown) are
+    projected; the others (and points behind the camera) move by the median shift of the
+    projected ones (no shift when none projects)."""
+    pts = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+    X = np.asarray(X_ref, dtype=np.float64).reshape(-1, 3)
+    has = np.isfinite(X).all(1)
+    out = pts.copy()
+    if has.any():
+        uv, z = project(K, transform_points(T_cr, X[has]))
+        good = np.isfinite(uv).all(1) & (z > 0)
+        idx = np.flatnonzero(has)[good]
+        out[idx] = uv[good]
+        if len(idx):
+            shift = np.median(uv[good] - pts[idx], axis=0)
+            rest = np.ones(len(pts), bool)
+            rest[idx] = False
+            out[rest] += shift
+    return out
+
+
 def disparity_to_depth(disparity: np.ndarray, fx: float, baseline_mm: float) -> np.ndarray:
     """Rectified disparity (px, left minus right x) -> z-depth (mm); NaN where d <= 0."""
     d = np.asarray(disparity, dtype=np.float64)

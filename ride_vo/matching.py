@@ -29,7 +29,15 @@ from ride_vo.features.base import Features
 METHODS = ("mnn", "ratio", "dual_softmax")
 DEFAULT_BLOCK_ELEMENTS = 1 << 23
 
-__all__ = ["METHODS", "gms_filter", "match", "match_dual_softmax", "match_mnn", "match_ratio"]
+__all__ = [
+    "METHODS",
+    "gms_filter",
+    "match",
+    "match_dual_softmax",
+    "match_mnn",
+    "match_ratio",
+    "match_ratio_guided",
+]
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -364,6 +372,108 @@ def _dual_softmax_lse(
         col_s = col_s * np.exp(col_m - new_m) + z.sum(0, dtype=np.float64)
         col_m = new_m
     return lse_row, (col_m + np.log(col_s)).astype(np.float32)
+
+
+def match_ratio_guided(
+    f0: Features,
+    f1: Features,
+    pred0: np.ndarray,
+    cell_px: float,
+    ratio: float = 0.8,
+    mutual: bool = False,
+    return_scores: bool = False,
+) -> Any:
+    """Lowe's ratio test (as :func:`match_ratio`) over the candidates near a prediction.
+
+    ``pred0`` (N0, 2): where each keypoint of f0 is expected in f1's image (pixels; NaN
+    rows get no match). The image is cut into square cells of ``cell_px``; row i is
+    compared with f1's keypoints in the 3 x 3 cells around the cell of ``pred0[i]``, so
+    every keypoint within ``cell_px`` of the prediction (either axis) is a candidate, and
+    none beyond ``2 * cell_px``. Nearest and second-nearest distances are taken over those
+    candidates; ``mutual=True`` asks that row i also be the nearest of f0's rows whose
+    candidates include nn(i) (the relation is symmetric). Ties go to the lower index, as in
+    the brute-force matchers. With cells larger than the image this is :func:`match_ratio`.
+    """
+    d0, d1 = _descriptors(f0), _descriptors(f1)
+    n0, n1 = len(d0), len(d1)
+    if n0 == 0 or n1 == 0:
+        return _empty(return_scores)
+    pred0 = np.asarray(pred0, np.float64).reshape(n0, 2)
+    ok0 = np.isfinite(pred0).all(1)
+    c0 = np.full((n0, 2), np.iinfo(np.int32).min // 2, np.int64)
+    c0[ok0] = np.floor(pred0[ok0] / cell_px).astype(np.int64)
+    c1 = np.floor(np.asarray(f1.keypoints, np.float64) / cell_px).astype(np.int64)
+    near = _NearCells(d0, d1)
+    nn = np.zeros(n0, np.int64)
+    best = np.full(n0, np.inf, np.float32)
+    second = np.full(n0, np.inf, np.float32)
+    for rows, cols in _cell_groups(c0, c1, np.flatnonzero(ok0)):
+        j, b, s2 = near.two_nearest(rows, cols)
+        nn[rows], best[rows], second[rows] = j, b, s2
+    ok = np.isfinite(best) & (best < ratio * second)
+    if mutual:  # nearest row of each column that a passing row chose
+        cand = np.unique(nn[ok])
+        col_arg = np.full(n1, -1, np.int64)
+        for cols, rows in _cell_groups(c1, c0, cand):
+            col_arg[cols] = near.nearest_row(cols, rows)
+        ok &= col_arg[nn] == np.arange(n0)
+    i = np.flatnonzero(ok)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.where(np.isinf(second), 0.0, best / second)
+    return _out(i, nn[i], r[i], return_scores)
+
+
+def _cell_groups(
+    ca: np.ndarray, cb: np.ndarray, subset: np.ndarray
+) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """For each cell of ``ca`` among the rows ``subset``: those rows, and the rows of ``cb``
+    in the 3 x 3 cells around it (both ascending)."""
+    if len(subset) == 0:
+        return
+    cells, inv = np.unique(ca[subset], axis=0, return_inverse=True)
+    order = np.argsort(inv.reshape(-1), kind="stable")
+    bounds = np.searchsorted(inv.reshape(-1)[order], np.arange(len(cells) + 1))
+    for k, (cx, cy) in enumerate(cells):
+        rows = subset[order[bounds[k] : bounds[k + 1]]]
+        cols = np.flatnonzero((np.abs(cb[:, 0] - cx) <= 1) & (np.abs(cb[:, 1] - cy) <= 1))
+        if len(cols):
+            yield rows, cols
+
+
+class _NearCells:
+    """Distances between selected rows of two descriptor sets (Hamming bits for binary,
+    Euclidean between unit vectors for float), for :func:`match_ratio_guided`."""
+
+    def __init__(self, d0: np.ndarray, d1: np.ndarray) -> None:
+        self.binary = _is_binary(d0, d1)
+        if self.binary:
+            self.a, self.b = np.ascontiguousarray(d0), np.ascontiguousarray(d1)
+        else:
+            m = _Metric(d0, d1)
+            self.a, self.b = m.a, m.b
+
+    def two_nearest(
+        self, rows: np.ndarray, cols: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per row: the nearest column (an index of the full set), its distance and the
+        second-nearest distance (inf with one candidate)."""
+        if self.binary:
+            I, D = _hamming_knn(self.a[rows], self.b[cols], 2)
+            return cols[I[:, 0]], D[:, 0], D[:, 1]
+        s = self.a[rows] @ self.b[cols].T
+        k = np.arange(len(rows))
+        j = s.argmax(1)
+        sb = s[k, j].copy()
+        s[k, j] = -np.inf
+        s2 = s.max(1) if len(cols) >= 2 else np.full(len(rows), -np.inf, np.float32)
+        d = lambda v: np.sqrt(np.maximum(2.0 - 2.0 * v, 0.0)).astype(np.float32)  # noqa: E731
+        return cols[j], d(sb), np.where(np.isfinite(s2), d(s2), np.inf).astype(np.float32)
+
+    def nearest_row(self, cols: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """Per column: its nearest row among ``rows`` (an index of the full set)."""
+        if self.binary:
+            return rows[_hamming_knn(self.b[cols], self.a[rows], 1)[0][:, 0]]
+        return rows[(self.b[cols] @ self.a[rows].T).argmax(1)]
 
 
 _MATCHERS = {"mnn": match_mnn, "ratio": match_ratio, "dual_softmax": match_dual_softmax}

@@ -143,3 +143,14 @@ def test_stereo_depth_sgbm_and_sparse_match_rendered_truth(tmp_path):
     ok = np.isfinite(zs) & np.isfinite(truth)
     assert ok.sum() > 100
     assert np.median(np.abs(zs[ok] - truth[ok]) / truth[ok]) < 0.03
+
+
+def test_predict_keypoints_projects_3d_points_and_shifts_the_rest():
+    K = np.array([[500.0, 0, 320], [0, 500.0, 256], [0, 0, 1]])
+    pts = np.array([[320.0, 256.0], [420.0, 256.0], [100.0, 100.0]])
+    X = g.backproject(K, pts, np.array([50.0, 50.0, np.nan]))
+    T = g.se3(np.eye(3), [1.0, 0.0, 0.0])  # the points move 1 mm right: 10 px at 50 mm
+    pred = g.predict_keypoints(K, pts, X, T)
+    np.testing.assert_allclose(pred[:2], pts[:2] + [10.0, 0.0])
+    np.testing.assert_allclose(pred[2], pts[2] + [10.0, 0.0])  # no 3D: the median shift
+    np.testing.assert_allclose(g.predict_keypoints(K, pts, np.full((3, 3), np.nan), T), pts)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from ride_vo.features.base import Features
-from ride_vo.matching import gms_filter, match
+from ride_vo.matching import gms_filter, match, match_ratio_guided
 
 
 def unit(x: np.ndarray) -> np.ndarray:
@@ -262,3 +262,38 @@ def test_gms_keeps_consistent_motion_drops_outliers() -> None:
     assert recall > 0.8, recall
     assert precision > 0.97, precision
     assert gms_filter(f0, f1, matches[:0]).shape == (0, 2)
+
+
+@pytest.mark.parametrize("binary", [True, False])
+def test_guided_ratio_with_cells_larger_than_the_image_is_the_ratio_test(binary: bool) -> None:
+    rng = np.random.default_rng(11)
+    if binary:
+        d0, d1 = random_binary(300, seed=1), random_binary(280, seed=2)
+        d1[:100] = d0[:100] ^ (rng.random((100, 32)) < 0.05) * np.uint8(1)  # near copies
+    else:
+        d0, d1 = random_float(300, seed=1), random_float(280, seed=2)
+        d1[:100] = unit(d0[:100] + 0.1 * rng.standard_normal((100, 64)))
+    kp0 = rng.uniform(0, 640, (300, 2))
+    kp1 = rng.uniform(0, 640, (280, 2))
+    f0, f1 = as_features(d0, kp0), as_features(d1, kp1)
+    for mutual in (False, True):
+        ref, r_ref = match(f0, f1, "ratio", ratio=0.85, mutual=mutual, return_scores=True)
+        m, r = match_ratio_guided(f0, f1, kp0, 1e9, ratio=0.85, mutual=mutual, return_scores=True)
+        np.testing.assert_array_equal(m, ref)
+        np.testing.assert_allclose(r, r_ref, rtol=1e-6)
+
+
+def test_guided_ratio_only_looks_near_the_prediction() -> None:
+    d = random_binary(3, seed=4)
+    # candidate 0 is the exact copy of row 0 but far from its prediction; 1 is near and
+    # 2 bits off; 2 is near and random
+    d1 = np.stack([d[0], d[0] ^ np.uint8(3), d[2]])
+    kp1 = np.array([[600.0, 400.0], [50.0, 50.0], [60.0, 40.0]])
+    f0 = as_features(d[:1], np.array([[0.0, 0.0]]))
+    f1 = as_features(d1, kp1)
+    np.testing.assert_array_equal(match(f0, f1, "ratio", ratio=0.8), [[0, 0]])
+    # cells of 32 px: the prediction (52, 48) sees kp1[1] and kp1[2], not kp1[0]
+    m = match_ratio_guided(f0, f1, np.array([[52.0, 48.0]]), 32, ratio=0.8, mutual=True)
+    np.testing.assert_array_equal(m, [[0, 1]])
+    # no prediction: no match
+    assert len(match_ratio_guided(f0, f1, np.array([[np.nan, np.nan]]), 32, ratio=0.8)) == 0

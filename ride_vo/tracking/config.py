@@ -32,6 +32,10 @@ class TrackerConfig:
     ratio: float = 0.85
     dual_softmax_threshold: float = 0.5
     gms: bool = False
+    # binary descriptors with the ratio matcher: compare each keyframe keypoint only with the
+    # frame's keypoints in the 3 x 3 cells of this size (px) around where the last pose puts
+    # it, and match globally where that fails (0: always globally)
+    guided_cell_px: float = 0.0
     # two-view and PnP
     ransac_threshold_px: float = 1.0
     ransac_confidence: float = 0.999

@@ -40,21 +40,54 @@ class FrontEnd:
             self._pool.shutdown(wait=True)
             self._pool = None
 
-    def match(self, f0: Features, f1: Features) -> np.ndarray:
-        from ride_vo.matching import gms_filter, match
+    def match(self, f0: Features, f1: Features, pred0: np.ndarray | None = None) -> np.ndarray:
+        """Matches of f0's keypoints to f1's; with ``pred0`` (f0's keypoints predicted in
+        f1's image) only near the predictions (``guided_cell_px``)."""
+        from ride_vo.matching import gms_filter, match, match_ratio_guided
 
         if len(f0) == 0 or len(f1) == 0:
             return np.zeros((0, 2), np.int64)
-        m = np.asarray(
-            match(f0, f1, method=self.match_method, **self.match_opts), np.int64
-        ).reshape(-1, 2)
+        if pred0 is not None:
+            m = match_ratio_guided(f0, f1, pred0, self.cfg.guided_cell_px, **self.match_opts)
+        else:
+            m = match(f0, f1, method=self.match_method, **self.match_opts)
+        m = np.asarray(m, np.int64).reshape(-1, 2)
         if self.cfg.gms and len(m) > 0:
             m = gms_filter(f0, f1, m)
         return m
 
-    def track(self, kf: Keyframe, f: Features, times: dict[str, float]) -> Tracked:
+    def _guided(self, kf: Keyframe, f: Features) -> bool:
+        return (
+            self.cfg.guided_cell_px > 0
+            and self.match_method == "ratio"
+            and kf.features.descriptors.dtype == np.uint8
+            and f.descriptors.dtype == np.uint8
+        )
+
+    def track(
+        self,
+        kf: Keyframe,
+        f: Features,
+        times: dict[str, float],
+        T_wc_prior: np.ndarray | None = None,
+    ) -> Tracked:
+        """Match against ``kf`` and solve the pose. With ``T_wc_prior`` (the last known
+        camera pose) and ``guided_cell_px``, matching looks near where that pose puts the
+        keyframe's keypoints first, and globally where that fails."""
+        if T_wc_prior is not None and self._guided(kf, f):
+            pred = geo.predict_keypoints(
+                self.K, kf.features.keypoints, kf.points_cam, geo.inv_se3(T_wc_prior) @ kf.T_wc
+            )
+            res = self._track(kf, f, times, pred)
+            if res.ok:
+                return res
+        return self._track(kf, f, times, None)
+
+    def _track(
+        self, kf: Keyframe, f: Features, times: dict[str, float], pred: np.ndarray | None
+    ) -> Tracked:
         t0 = time.perf_counter()
-        m = self.match(kf.features, f)
+        m = self.match(kf.features, f, pred)
         t1 = time.perf_counter()
         add_ms(times, "matching", t0, t1)
         try:
@@ -63,16 +96,21 @@ class FrontEnd:
             add_ms(times, "pose", t1, time.perf_counter())
 
     def track_with_recovery(
-        self, cur: Keyframe, older: list[Keyframe], f: Features, times: dict[str, float]
+        self,
+        cur: Keyframe,
+        older: list[Keyframe],
+        f: Features,
+        times: dict[str, float],
+        T_wc_prior: np.ndarray | None = None,
     ) -> tuple[Tracked, Keyframe | None]:
         """Track against ``cur``, else against ``older`` (newest first, at most
         ``recover_keyframes``). Returns the result and the keyframe it recovered on (None
         when ``cur`` worked or nothing did); a failed result carries ``cur``'s reason."""
-        tracked = self.track(cur, f, times)
+        tracked = self.track(cur, f, times, T_wc_prior)
         if tracked.ok:
             return tracked, None
         for k in older[: self.cfg.recover_keyframes]:
-            alt = self.track(k, f, times)
+            alt = self.track(k, f, times, T_wc_prior)
             if alt.ok:
                 self.recoveries += 1
                 return alt, k

@@ -282,7 +282,9 @@ class Tracker:
                 _starts_segment(rec, kf)
         else:
             older = self.map.recovery_candidates(self.cur)
-            tracked, recovered_on = self.frontend.track_with_recovery(self.cur, older, f, times)
+            tracked, recovered_on = self.frontend.track_with_recovery(
+                self.cur, older, f, times, self.last_T_wc
+            )
             if recovered_on is not None:
                 self.cur = recovered_on
                 ev.messages.append(f"frame {i}: recovered on keyframe {recovered_on.id}")
