@@ -87,6 +87,30 @@ def test_figures_rotation_merges_runs(tmp_path):
         tool.load_rotation_results(bad)
 
 
+def test_figures_runs_joins_folders_in_iteration_order(tmp_path):
+    tool = _load("figures")
+    head = "iteration,elapsed_s,loss,orientation,description\n"
+    for name, rows in (("a", [(10, 5.0), (20, 4.0)]), ("b", [(20, 9.0), (30, 3.0)])):
+        d = tmp_path / name
+        d.mkdir()
+        (d / "train.csv").write_text(head + "".join(f"{i},0,{v},0.25,{v}\n" for i, v in rows))
+        (d / "val.csv").write_text(head + "".join(f"{i},0,{v},0.24,{v}\n" for i, v in rows))
+    label, tr, va = tool._run_logs(f"run={tmp_path / 'a'}+{tmp_path / 'b'}")
+    assert label == "run"
+    assert tr["iteration"] == [10, 20, 30] and tr["loss"] == [5.0, 4.0, 3.0]  # b's 20 dropped
+    assert va["iteration"] == [10, 20, 30]
+    out = tmp_path / "runs.png"
+    assert (
+        tool.main(
+            ["runs", f"run={tmp_path / 'a'}+{tmp_path / 'b'}", "-o", str(out), "--mark", "20"]
+        )
+        == 0
+    )
+    assert out.stat().st_size > 1000
+    with pytest.raises(SystemExit, match="does not exist"):
+        tool._run_logs(f"x={tmp_path / 'missing'}")
+
+
 def _full_row(seq, feat, sim3, se3):
     keys = ("posed", "frames", "keyframes", "segments", "lost_frames", "inliers_mean")
     r = dict(_row(seq, feat, sim3, se3), **{k: 1 for k in keys})
@@ -140,6 +164,7 @@ def test_pool_merges_earlier_runs_and_refuses_duplicates(bench, tmp_path, capsys
         ("figures", ["rotation", "--help"]),
         ("figures", ["rrd", "--help"]),
         ("figures", ["synthetic-vs-real", "--help"]),
+        ("figures", ["runs", "--help"]),
     ],
 )
 def test_python_entry_points_have_help(name, argv, capsys):

@@ -16,6 +16,11 @@
         judge the renderer's realism at a glance (docs/synthetic_vs_real.png). Real frames
         are read from the (not redistributable) shared data folder and appear only
         downscaled; synthetic frames are rendered at 640x512 with ride_vo.synth.
+    python tools/figures.py runs LABEL=DIR[+DIR...]... -o PNG [--from N] [--mark N]
+        several training runs' curves overlaid (validation loss, L_O, L_D, rotated-pair
+        MMA@3, and the training loss averaged over 100 iterations) from each run folder's
+        train.csv / val.csv; DIR+DIR joins the folders of one run in iteration order (the
+        shipped logs and the run that continued them). model/MODEL_CARD.md's curves.
 
 `python tools/figures.py SUBCOMMAND --help` for each one's options.
 """
@@ -284,6 +289,80 @@ def synthetic_vs_real(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_logs(spec: str) -> tuple[str, dict[str, list[float]], dict[str, list[float]]]:
+    """'LABEL=DIR+DIR' -> (label, train rows, val rows), the folders joined by iteration."""
+    from ride_vo.ride.train.plots import _read
+
+    label, _, dirs = spec.rpartition("=")
+    tr: dict[str, list[float]] = defaultdict(list)
+    va: dict[str, list[float]] = defaultdict(list)
+    last_tr = last_va = -1.0
+    for d in dirs.split("+"):
+        if not (Path(d) / "train.csv").exists():
+            raise SystemExit(f"figures.py runs: {d}/train.csv does not exist")
+        for rows, acc, key in (
+            (_read(Path(d) / "train.csv"), tr, "t"),
+            (_read(Path(d) / "val.csv"), va, "v"),
+        ):
+            start = last_tr if key == "t" else last_va
+            keep = [i for i, it in enumerate(rows.get("iteration", [])) if it > start]
+            for k, v in rows.items():
+                acc[k].extend(v[i] for i in keep)
+            if acc.get("iteration"):
+                if key == "t":
+                    last_tr = acc["iteration"][-1]
+                else:
+                    last_va = acc["iteration"][-1]
+    return label or dirs, dict(tr), dict(va)
+
+
+def runs(args: argparse.Namespace) -> int:
+    import math
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, axes = plt.subplots(1, 5, figsize=(20, 3.6))
+    panels = [
+        ("loss", "validation loss", "v"),
+        ("orientation", "L_O (validation)", "v"),
+        ("description", "L_D (validation)", "v"),
+        ("mma3_rot", "rotated-pair MMA@3 (validation)", "v"),
+        ("loss", "training loss, mean of 100 iterations", "t"),
+    ]
+    for spec in args.runs:
+        label, tr, va = _run_logs(spec)
+        for ax, (key, title, kind) in zip(axes, panels):
+            rows = va if kind == "v" else tr
+            if not rows.get(key):
+                continue
+            it, y = np.asarray(rows.get("iteration", [])), np.asarray(rows.get(key, []), float)
+            sel = it >= args.start
+            it, y = it[sel], y[sel]
+            if kind == "t" and len(y):
+                b = (it // 100).astype(int)
+                ub = np.unique(b)
+                it = np.array([it[b == u].mean() for u in ub])
+                y = np.array([np.nanmean(y[b == u]) for u in ub])
+            if len(y):
+                ax.plot(it, y, "o-" if kind == "v" else "-", ms=2.5, lw=1, label=label)
+            ax.set_title(title, fontsize=9)
+    axes[1].axhline(math.log(8) / 8, ls="--", lw=0.8, color="gray", label="flat histogram")
+    for ax in axes:
+        if args.mark is not None:
+            ax.axvline(args.mark, ls=":", lw=0.8, color="k")
+        ax.set_xlabel("iteration")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.out, dpi=80)
+    print(f"wrote {args.out}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -309,6 +388,12 @@ def main(argv: list[str] | None = None) -> int:
         "-o", "--out", default=str(REPO / "docs" / "synthetic_vs_real.png"), help="PNG to write"
     )
     s.set_defaults(func=synthetic_vs_real)
+    u = sub.add_parser("runs", help="several training runs' curves overlaid")
+    u.add_argument("runs", nargs="+", metavar="LABEL=DIR[+DIR...]", help="run folders")
+    u.add_argument("-o", "--out", type=Path, required=True, help="PNG to write")
+    u.add_argument("--from", dest="start", type=float, default=0, help="first iteration shown")
+    u.add_argument("--mark", type=float, default=None, help="a dotted line at this iteration")
+    u.set_defaults(func=runs)
     args = p.parse_args(argv)
     return args.func(args)
 
