@@ -87,3 +87,42 @@ def test_cli_splits_an_onnx_file(tmp_path, capsys):
     assert "ride-t.trunk.onnx" in capsys.readouterr().out
     assert sparse_head_split(tmp_path / "ride-t.onnx") == tmp_path / "ride-t.trunk.onnx"
     assert (tmp_path / "ride-t.head.onnx").is_file()
+
+
+def test_int8_export_keeps_the_score_tail_float_and_quantises_the_trunk(tmp_path, capsys):
+    pytest.importorskip("torch")
+    import onnx
+
+    from ride_vo.cli import main as cli_main
+    from ride_vo.ride import export as ex
+
+    p = tmp_path / "ride-tiny.onnx"
+    ex.export_random("ride-tiny", p, seed=0)
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    rng = np.random.default_rng(1)
+    for i in range(4):
+        img = cv2.GaussianBlur(rng.integers(0, 256, (80, 96), dtype=np.uint8), (0, 0), 2.0)
+        cv2.imwrite(str(frames / f"f{i:02d}.png"), img)
+    args = ["export", str(p), "--int8", str(frames), "--calibration-frames", "1-4"]
+    assert cli_main(args + ["--calibration-size", "0"]) == 0
+    q, qt = tmp_path / "ride-tiny.int8.onnx", tmp_path / "ride-tiny.int8.trunk.onnx"
+    assert q.is_file() and qt.is_file()
+    assert sparse_head_split(q) == qt
+    for path in (q, qt):
+        g = onnx.load(str(path)).graph
+        producers = {o: n for n in g.node for o in n.output}
+        for n in g.node:  # group max and sigmoid read float logits, not a dequantised 8-bit map
+            if n.op_type in ("ReduceMax", "Sigmoid"):
+                assert producers[n.input[0]].op_type in ("Conv", "ReduceMax"), n.name
+        first = [n for n in g.node if n.op_type == "Conv" and n.input[0] == "image"]
+        assert len(first) == 1  # the first conv reads the float image
+    img = cv2.imread(str(frames / "f00.png"), cv2.IMREAD_GRAYSCALE)
+    d8, s8 = _pair(p, precision="int8", max_keypoints=200)
+    assert d8.model_path == q and s8.model_path == qt and s8.head_session is not None
+    fa, fb = d8(img), s8(img)
+    assert len(fb.keypoints) > 20 and len(np.unique(fb.scores)) > 0.9 * len(fb.scores)
+    assert np.array_equal(fa.keypoints, fb.keypoints)  # the same trunk, quantised alike
+    ref = RideExtractor(p, max_keypoints=200)(img)
+    common = len({tuple(k) for k in ref.keypoints} & {tuple(k) for k in fb.keypoints})
+    assert common > 0.5 * len(ref.keypoints)

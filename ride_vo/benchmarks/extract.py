@@ -186,13 +186,37 @@ def output_conv_nodes(model_path: Path) -> list[str]:
     ]
 
 
+def first_conv_nodes(model_path: Path) -> list[str]:
+    """Names of the Conv nodes that read the graph input ``image`` (the first layer)."""
+    import onnx
+
+    g = onnx.load(str(model_path)).graph
+    return [n.name for n in g.node if n.op_type == "Conv" and n.input[0] == "image"]
+
+
+CALIBRATION_METHODS = ("minmax", "percentile", "entropy")
+
+
 def quantize_int8(
-    fp32_path: Path, out_path: Path, calib: list[np.ndarray], fp32_heads: bool = True
+    fp32_path: Path,
+    out_path: Path,
+    calib: list[np.ndarray],
+    fp32_heads: bool = True,
+    fp32_first: bool = True,
+    method: str = "minmax",
 ) -> Path:
-    """Static QDQ quantization (uint8 activations, int8 per-channel weights, MinMax
-    calibration) of an exported RIDE graph. ``calib``: network inputs [1,1,H,W] float32.
-    fp32_heads: keep the heads' final 1x1 convs (< 1 % of the MACs) in float, so that the
-    score logits and descriptor fields are not rounded to 8 bits."""
+    """Static QDQ quantization (uint8 activations, int8 per-channel weights) of an
+    exported RIDE graph. ``calib``: network inputs [1,1,H,W] float32.
+
+    Only the convolutions and their ReLUs are quantised: the score tail (group max,
+    sigmoid) stays float, so that the score map has no 8-bit plateaus (quantised, it let
+    NMS keep ~27 % more keypoints than fp32 on SCARED frames at 320 px, ties on a plateau
+    all surviving). fp32_heads: keep the heads' final 1x1 convs (< 1 % of the MACs) in
+    float, so that the score logits and descriptor fields are not rounded to 8 bits.
+    fp32_first: keep the first conv (1 input channel, 0.1 % of the MACs; slower in int8
+    than in float) in float, on the unrounded image. method: calibration, one of
+    :data:`CALIBRATION_METHODS` (percentile: the 99.999th percentile of |x|).
+    """
     from onnxruntime.quantization import (
         CalibrationDataReader,
         CalibrationMethod,
@@ -200,6 +224,14 @@ def quantize_int8(
         QuantType,
         quantize_static,
     )
+
+    methods = {
+        "minmax": CalibrationMethod.MinMax,
+        "percentile": CalibrationMethod.Percentile,
+        "entropy": CalibrationMethod.Entropy,
+    }
+    if method not in methods:
+        raise ValueError(f"calibration method {method!r}: choose from {CALIBRATION_METHODS}")
 
     class Reader(CalibrationDataReader):
         def __init__(self) -> None:
@@ -218,6 +250,9 @@ def quantize_int8(
         src = pre
     except Exception:  # noqa: BLE001 - pre-processing is an optimisation only
         src = fp32_path
+    exclude = output_conv_nodes(Path(src)) if fp32_heads else []
+    if fp32_first:
+        exclude += first_conv_nodes(Path(src))
     quantize_static(
         str(src),
         str(out_path),
@@ -226,8 +261,10 @@ def quantize_int8(
         activation_type=QuantType.QUInt8,
         weight_type=QuantType.QInt8,
         per_channel=True,
-        calibrate_method=CalibrationMethod.MinMax,
-        nodes_to_exclude=output_conv_nodes(Path(src)) if fp32_heads else [],
+        op_types_to_quantize=["Conv", "Relu"],
+        calibrate_method=methods[method],
+        nodes_to_exclude=exclude,
+        extra_options={"CalibPercentile": 99.999} if method == "percentile" else {},
     )
     if src != fp32_path:
         Path(src).unlink(missing_ok=True)
@@ -238,8 +275,10 @@ def quantize_int8(
             "format": "QDQ",
             "activations": "uint8",
             "weights": "int8 per-channel",
-            "calibration": f"{len(calib)} frames, MinMax",
+            "calibration": f"{len(calib)} frames, {method}",
+            "quantised_ops": ["Conv", "Relu"],
             "float_head_outputs": fp32_heads,
+            "float_first_conv": fp32_first,
         }
         out_path.with_suffix(".json").write_text(json.dumps(meta, indent=2) + "\n")
     return out_path
@@ -548,14 +587,16 @@ def run_benchmark(
                     )
                 if extras:
                     ex = RideExtractor(files["raw"], max_keypoints=10000, threads=threads)
-                    ex.session = s_raw
+                    if ex.model_path == Path(files["raw"]):  # no trunk/head split
+                        ex.session = s_raw
                     add(
                         cfg_name,
                         size,
                         "extract total fp32",
                         time_call(partial(ex, img), reps),
                         macs,
-                        note="RideExtractor call: preprocess + network + top-10000 + alignment",
+                        note="RideExtractor call: preprocess + network + top-10000 + alignment"
+                        + (" (descriptor head at the keypoints)" if ex.head_session else ""),
                     )
                 if extras and torch is not None:
                     lt = layout_tail_cost(cfg_name, size, work, threads)

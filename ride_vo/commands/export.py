@@ -55,6 +55,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="calibration frames, spread evenly over --calibration-frames (default 8)",
     )
     p.add_argument(
+        "--calibration-method",
+        choices=["minmax", "percentile", "entropy"],
+        default="minmax",
+        help="int8 activation ranges: minmax (default), percentile (99.999th) or entropy",
+    )
+    p.add_argument(
         "--calibration-size",
         type=int,
         default=320,
@@ -219,16 +225,45 @@ def quantize_model(fp32: Path, args: argparse.Namespace, out: Path | None) -> Pa
             raise InputError(f"export --int8: {p}: cannot read the image")
         calib.append(ex.preprocess(img)[0])
     out = out or int8_path(fp32)
-    quantize_int8(fp32, out, calib)
-    side = out.with_suffix(".json")
+    method = getattr(args, "calibration_method", "minmax")
+    quantize_int8(fp32, out, calib, method=method)
+    frames = {
+        "images": str(args.int8),
+        "frames": args.calibration_frames,
+        "files": [p.name for p in paths],
+        "longest_side": size,
+    }
+    _mark_int8(out.with_suffix(".json"), frames)
+    # the fp32 graph's trunk/head split, if current: quantise its trunk too (the head, a
+    # 1x1-output conv run at the kept keypoints, stays float)
+    from ride_vo.features.ride import sparse_head_split
+    from ride_vo.ride.onnx_split import file_sha256, trunk_path
+
+    t = trunk_path(out)
+    for stale in (t, t.with_suffix(".json")):
+        stale.unlink(missing_ok=True)
+    fp32_trunk = sparse_head_split(fp32) if getattr(args, "sparse_head", True) else None
+    if fp32_trunk is not None:
+        quantize_int8(fp32_trunk, t, calib, method=method)
+        tmeta = json.loads(fp32_trunk.with_suffix(".json").read_text())
+        head = fp32_trunk.with_name(tmeta["head_model"])
+        if head.parent.resolve() != out.parent.resolve():
+            import shutil
+
+            shutil.copy(head, out.parent / head.name)
+        tmeta["quantization"] = json.loads(t.with_suffix(".json").read_text())["quantization"]
+        tmeta["split_from"] = out.name
+        tmeta["split_from_sha256"] = file_sha256(out)
+        t.with_suffix(".json").write_text(json.dumps(tmeta, indent=2) + "\n")
+        _mark_int8(t.with_suffix(".json"), frames)
+    return out
+
+
+def _mark_int8(side: Path, frames: dict) -> None:
+    import json
+
     if side.is_file():
         meta = json.loads(side.read_text())
         meta["precision"] = "int8"
-        meta.setdefault("quantization", {})["calibration_frames"] = {
-            "images": str(args.int8),
-            "frames": args.calibration_frames,
-            "files": [p.name for p in paths],
-            "longest_side": size,
-        }
+        meta.setdefault("quantization", {})["calibration_frames"] = frames
         side.write_text(json.dumps(meta, indent=2) + "\n")
-    return out
