@@ -34,7 +34,8 @@ class TrackerConfig:
     gms: bool = False
     # binary descriptors with the ratio matcher: compare each keyframe keypoint only with the
     # frame's keypoints in the 3 x 3 cells of this size (px) around where the last pose puts
-    # it, and match globally where that fails (0: always globally)
+    # it, and match globally where that fails (0: always globally). Off: 32 or 64 px halve ORB
+    # matching but raised the ATE over the nine SCARED d9 samples (docs/benchmarks/tracker.md)
     guided_cell_px: float = 0.0
     # two-view and PnP
     ransac_threshold_px: float = 1.0
