@@ -260,6 +260,16 @@ def test_learning_rate_schedules():
     assert learning_rate(cos, 4100 + 3000) == pytest.approx(0.5 * (1e-3 + 1e-5))
     assert learning_rate(cos, 10100) == pytest.approx(1e-5)
     assert learning_rate(cos, 20000) == pytest.approx(1e-5)
+    cyc = tiny_config(lr=1e-3, lr_schedule="cosine", warmup=100, schedule_start=8150,
+                      schedule_cycle=1050, lr_min=1e-5)  # fmt: skip
+    one = tiny_config(lr=1e-3, lr_schedule="cosine", warmup=100, schedule_start=8150,
+                      schedule_end=9200, lr_min=1e-5)  # fmt: skip
+    for it in (8150, 8249, 8250, 8700, 9199):  # the first cycle is the single decay
+        assert learning_rate(cyc, it) == learning_rate(one, it)
+        assert learning_rate(cyc, it + 1050) == learning_rate(one, it)  # and so is the next
+        assert learning_rate(cyc, it + 5 * 1050) == learning_rate(one, it)
+    assert learning_rate(cyc, 9200) == pytest.approx(1e-5)  # a restart: warm-up step 1
+    assert learning_rate(cyc, 9199) < 2e-5
     lin = tiny_config(lr=3e-4, lr_schedule="linear", schedule_start=0, schedule_end=100)
     assert learning_rate(lin, 50) == pytest.approx(1.5e-4)
     with pytest.raises(ValueError):

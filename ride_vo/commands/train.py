@@ -72,6 +72,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="iteration the decay reaches --lr-min (default: --iterations)",
     )
     p.add_argument("--lr-min", type=float, default=0.0, help="learning rate at --schedule-end")
+    p.add_argument(
+        "--schedule-cycle",
+        type=int,
+        default=0,
+        help="warm restarts: repeat the warm-up and decay every N iterations from "
+        "--schedule-start (0: one decay to --schedule-end)",
+    )
     p.add_argument("--lambda-o", type=float, default=10.0, help="orientation loss weight")
     p.add_argument("--rotation", type=float, default=22.5, help="max in-plane rotation, deg")
     p.add_argument(
@@ -193,6 +200,7 @@ def main(args: argparse.Namespace) -> int:
         schedule_start=args.schedule_start or 0,
         schedule_end=args.schedule_end,
         lr_min=args.lr_min,
+        schedule_cycle=args.schedule_cycle,
         lambda_o=args.lambda_o,
         block=args.block,
         seed=args.seed,
@@ -249,7 +257,11 @@ def main(args: argparse.Namespace) -> int:
         print(
             f"lr schedule {tc.lr_schedule}: peak {tc.lr:g} after {tc.warmup} warm-up "
             f"iterations from {trainer.tc.schedule_start}, {tc.lr_min:g} at "
-            f"{tc.schedule_end or tc.iterations}",
+            + (
+                f"the end of every {tc.schedule_cycle}-iteration cycle (warm restarts)"
+                if tc.schedule_cycle > 0
+                else f"{tc.schedule_end or tc.iterations}"
+            ),
             flush=True,
         )
     import signal

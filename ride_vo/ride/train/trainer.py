@@ -91,6 +91,9 @@ class TrainConfig:
     schedule_start: int = 0
     schedule_end: int = 0  # 0: the run's iterations
     lr_min: float = 0.0
+    # > 0: warm restarts, the warm-up and decay repeat every schedule_cycle iterations from
+    # schedule_start (schedule_end is then unused)
+    schedule_cycle: int = 0
     amp: bool = True  # False: precision "auto" means fp32 on every device
     precision: str = "auto"  # auto, fp32, bf16 or fp16 (CUDA); see resolve_precision
     threads: int = 0  # torch threads on CPU (0: leave torch's default)
@@ -108,13 +111,17 @@ def learning_rate(tc: TrainConfig, iteration: int) -> float:
     if tc.lr_schedule == "constant":
         return tc.lr
     start = tc.schedule_start
-    end = tc.schedule_end or tc.iterations
     i = iteration - start
     if i < 0:
         return tc.lr
+    if tc.schedule_cycle > 0:  # warm restarts: every cycle is the same warm-up and decay
+        i %= tc.schedule_cycle
+        length = tc.schedule_cycle
+    else:
+        length = (tc.schedule_end or tc.iterations) - start
     if tc.warmup > 0 and i < tc.warmup:
         return tc.lr * (i + 1) / tc.warmup
-    span = max(end - start - tc.warmup, 1)
+    span = max(length - tc.warmup, 1)
     t = min(max((i - tc.warmup) / span, 0.0), 1.0)
     if tc.lr_schedule == "cosine":
         return tc.lr_min + 0.5 * (tc.lr - tc.lr_min) * (1 + math.cos(math.pi * t))
