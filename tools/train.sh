@@ -21,6 +21,13 @@ data, refused by the loader), train_extra/ (593 real endoscopic frames from 10 p
 sources, one dataset) and two synthetic renders, made here if absent in checkpoints/synth_train
 (not committed; the same seeds remake them exactly). CPU settings: 100 px crops, batch 1
 (the paper: 182 px, batch 2; see tools/train_gpu.sh for those on a GPU).
+
+Learning rate (the CPU recipe, RECIPE below; model/MODEL_CARD.md "Learning-rate schedule"):
+Adam at a peak of 1e-3, 100 warm-up iterations, cosine decay to 1e-5 over 1,050
+iterations, repeated (warm restarts, --schedule-cycle 1050); the committed run's cycles
+count from iteration 8,150, a new run's from where it starts. Options
+after CONFIG override it, e.g. --lr 1e-4 --lr-schedule constant for the paper's constant
+1e-4.
 TXT
 }
 case "${1:-}" in -h|--help|"") usage; exit 0 ;; esac
@@ -41,6 +48,9 @@ render() {  # name seed motion deform
       --jpeg --no-depth -q
   fi
 }
+# the CPU recipe's learning rate: warm restarts of a 1e-3 cosine cycle (see --help)
+# (the cycles count from where the schedule first started: a resumed run keeps its start)
+RECIPE=(--lr 1e-3 --lr-schedule cosine --warmup 100 --lr-min 1e-5 --schedule-cycle 1050)
 render roll_s11 11 roll breathing
 render gentle_s12 12 gentle none
 cmd=(.venv/bin/ride-vo train --config "$CONFIG"
@@ -51,7 +61,7 @@ cmd=(.venv/bin/ride-vo train --config "$CONFIG"
          "$DATA/train_extra"
   --iterations 100000 --out "$OUT" --crop-size 100 --batch 1 --threads "${THREADS:-1}"
   --val-every 100 --val-pairs 6 --checkpoint-every 50 --checkpoint-minutes 5
-  --snapshot-every 100 --log-every 10 --no-progress "$@")
+  --snapshot-every 100 --log-every 10 --no-progress "${RECIPE[@]}" "$@")
 if [ -n "${FOREGROUND:-}" ]; then
   exec "${cmd[@]}"
 fi
