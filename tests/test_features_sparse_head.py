@@ -126,3 +126,15 @@ def test_int8_export_keeps_the_score_tail_float_and_quantises_the_trunk(tmp_path
     ref = RideExtractor(p, max_keypoints=200)(img)
     common = len({tuple(k) for k in ref.keypoints} & {tuple(k) for k in fb.keypoints})
     assert common > 0.5 * len(ref.keypoints)
+    # a different fp32 file under the same name: its old int8 copy is refused, not used
+    ex.export_random("ride-tiny", tmp_path / "other.onnx", seed=2, sparse_head=False)
+    shutil.copy(tmp_path / "other.onnx", p)
+    from ride_vo.errors import InputError
+
+    with pytest.raises(InputError, match="quantised from another"):
+        RideExtractor(p, precision="int8")
+    # re-exporting removes the int8 copies it would make stale
+    ex.export_random("ride-tiny", p, seed=3)
+    assert not q.exists() and not qt.exists()
+    with pytest.raises(InputError, match="missing"):
+        RideExtractor(p, precision="int8")

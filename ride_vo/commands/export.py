@@ -233,11 +233,14 @@ def quantize_model(fp32: Path, args: argparse.Namespace, out: Path | None) -> Pa
         "files": [p.name for p in paths],
         "longest_side": size,
     }
+    from ride_vo.ride.onnx_split import file_sha256
+
+    frames["source_sha256"] = file_sha256(fp32)  # the extractor refuses a stale int8 copy
     _mark_int8(out.with_suffix(".json"), frames)
     # the fp32 graph's trunk/head split, if current: quantise its trunk too (the head, a
     # 1x1-output conv run at the kept keypoints, stays float)
     from ride_vo.features.ride import sparse_head_split
-    from ride_vo.ride.onnx_split import file_sha256, trunk_path
+    from ride_vo.ride.onnx_split import trunk_path
 
     t = trunk_path(out)
     for stale in (t, t.with_suffix(".json")):

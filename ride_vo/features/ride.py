@@ -290,11 +290,19 @@ def precision_path(model_path: Path, precision: str) -> Path:
     if precision == "fp32" or model_path.name.endswith(".int8.onnx"):
         return model_path
     q = model_path.with_name(model_path.stem + ".int8.onnx")
+    how = f"write it with `ride-vo export {model_path} --int8 IMAGES` (calibrated on frames of IMAGES)"
     if not q.is_file():
-        raise InputError(
-            f"precision int8: {q} is missing; write it with `ride-vo export {model_path} "
-            "--int8 IMAGES` (calibrated on frames of IMAGES)"
-        )
+        raise InputError(f"precision int8: {q} is missing; {how}")
+    try:
+        src = json.loads(q.with_suffix(".json").read_text())["quantization"]["calibration_frames"]
+        want = src.get("source_sha256")
+    except (OSError, KeyError, TypeError, json.JSONDecodeError):
+        want = None  # an int8 copy written before the source was recorded
+    if want is not None and model_path.is_file():
+        import hashlib
+
+        if hashlib.sha256(model_path.read_bytes()).hexdigest() != want:
+            raise InputError(f"precision int8: {q} was quantised from another {model_path.name}; {how}")
     return q
 
 

@@ -313,6 +313,11 @@ def export_onnx(
         )
     side = sidecar_dict(cfg, layout, mean, std, info, opset)
     sidecar_path(out_path).write_text(json.dumps(side, indent=2) + "\n")
+    # an int8 copy quantised from the file this export replaces is stale now
+    q = out_path.with_name(out_path.stem + ".int8.onnx")
+    for stale in (q, q.with_suffix(".json"), q.with_name(q.stem + ".trunk.onnx")):
+        stale.unlink(missing_ok=True)
+    q.with_name(q.stem + ".trunk.json").unlink(missing_ok=True)
     if sparse_head and layout == "raw":
         write_sparse_head(out_path)
     return out_path
