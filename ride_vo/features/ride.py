@@ -12,6 +12,12 @@ its first circular harmonic), the group alignment (cyclic shift of every field b
 orientation: a whole roll, or a fractional DFT shift, :func:`fractional_group_shift`) and
 the L2 normalisation.
 
+Where ``<model>.trunk.onnx`` (and the ``<model>.head.onnx`` its sidecar names) sit beside
+the model, split from this very file by ``ride-vo export`` (:mod:`ride_vo.ride.onnx_split`),
+the network step runs the trunk densely and the descriptor head only on the kept
+keypoints' k x k trunk windows: the same raw fields as the dense graph, to float rounding
+(bit for bit on SCARED frames), without the head's dense cost.
+
 Coordinates: keypoints are (x, y) in pixels of the image passed in, integer = pixel centre
 (OpenCV). Map pixel (u, v) is network-input pixel (u + border, v + border); after a resize
 by (sx, sy) = (w_in / w_net, h_in / h_net), x = (x_net + 0.5) * sx - 0.5 (cv2.resize's
