@@ -54,9 +54,23 @@ ex.save_checkpoint(model, f"model/{name}.pt", info=info)
 ex.export_onnx(model, packaged_model_dir() / f"{name}.onnx", training=info)
 logs = Path("model/train_logs") / name
 logs.mkdir(parents=True, exist_ok=True)
-for f in ("train.csv", "val.csv", "config.json"):
-    if (run / f).exists():
-        shutil.copy(run / f, logs / f)
+import csv
+for f in ("train.csv", "val.csv"):  # the run's rows, after the logs' earlier history
+    if not (run / f).exists():
+        continue
+    with (run / f).open() as fh:
+        reader = csv.DictReader(fh)
+        header, rows = list(reader.fieldnames or []), list(reader)
+    earlier = []
+    if (logs / f).exists() and rows:  # e.g. the iterations before an --init-from
+        with (logs / f).open() as fh:
+            earlier = [r for r in csv.DictReader(fh) if int(r["iteration"]) < int(rows[0]["iteration"])]
+    with (logs / f).open("w", newline="") as fh:
+        w = csv.DictWriter(fh, header, restval="", extrasaction="ignore", lineterminator="\n")
+        w.writeheader()
+        w.writerows(earlier + rows)
+if (run / "config.json").exists():
+    shutil.copy(run / "config.json", logs / "config.json")
 plot_curves(logs, logs / "curves.png")
 print(f"shipped {name} from {ckpt}: iteration {info.get('iteration')}, "
       f"run at {info.get('run_iterations_at_ship')} iterations")
