@@ -1,0 +1,79 @@
+"""The ride-t extractor alone, as the tracker configures it on the CPU, variants interleaved.
+
+    python tools/bench_extractor.py [--frames DIR] [--rounds 3] > out.jsonl
+
+Every variant runs in this one process (RideExtractor call: BGR -> gray, resize to 320 px,
+network, top-2,000 with NMS radius 2, alignment), on the first 20 frames of DIR (default
+../shared/data/scared_d9_640/left), onnxruntime threads not spinning, one warm-up call
+each, then ``--rounds`` rounds over the variants; one JSON line per variant with the CPU
+(process) and wall ms per frame of every round, and a last line with the load average.
+The shared machine's load moves the figures: compare rows of one run only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import cv2
+import onnxruntime as ort
+
+from ride_vo.features import packaged_model_dir
+from ride_vo.features.ride import RideExtractor
+
+VARIANTS = [
+    ("fp32, dense graph, onnxruntime default threads", "fp32", False, None),
+    ("fp32, trunk + sparse head, default threads", "fp32", True, None),
+    ("fp32, trunk + sparse head, 1 thread", "fp32", True, 1),
+    ("int8, trunk + float sparse head, default threads", "int8", True, None),
+    ("int8, trunk + float sparse head, 1 thread", "int8", True, 1),
+]
+
+
+def build(model: Path, prec: str, sparse: bool, threads: int | None) -> RideExtractor:
+    ex = RideExtractor(
+        model, max_keypoints=2000, input_size=320, nms_radius=2, precision=prec,
+        sparse_head=sparse, threads=threads, providers=["CPUExecutionProvider"],
+    )  # fmt: skip
+    so = ort.SessionOptions()  # as the tracker rebuilds it: threads sleep between runs
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    if threads:
+        so.intra_op_num_threads = threads
+    ex.session = ort.InferenceSession(str(ex.model_path), so, providers=["CPUExecutionProvider"])
+    return ex
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", default="../shared/data/scared_d9_640/left")
+    ap.add_argument("--model", default=str(packaged_model_dir() / "ride-t.onnx"))
+    ap.add_argument("--rounds", type=int, default=3)
+    args = ap.parse_args()
+    files = sorted(p for p in Path(args.frames).iterdir() if p.suffix in (".jpg", ".png"))[:20]
+    imgs = [cv2.imread(str(f)) for f in files]
+    print(json.dumps({"load_start": os.getloadavg()}))
+    exs = [build(Path(args.model), p, s, t) for _, p, s, t in VARIANTS]
+    for ex in exs:
+        ex(imgs[0])
+    res: list[list[tuple[float, float, int]]] = [[] for _ in exs]
+    for _ in range(args.rounds):
+        for i, ex in enumerate(exs):
+            c, w = time.process_time(), time.perf_counter()
+            n = sum(len(ex(im).keypoints) for im in imgs)
+            res[i].append(((time.process_time() - c) * 1e3 / len(imgs),
+                           (time.perf_counter() - w) * 1e3 / len(imgs), n // len(imgs)))  # fmt: skip
+    for (name, *_), ex, r in zip(VARIANTS, exs, res):
+        print(json.dumps({
+            "variant": name, "model": ex.model_path.name,
+            "cpu_ms": [round(a, 1) for a, _, _ in r], "wall_ms": [round(b, 1) for _, b, _ in r],
+            "keypoints": r[0][2],
+        }))  # fmt: skip
+    print(json.dumps({"load_end": os.getloadavg()}))
+
+
+if __name__ == "__main__":
+    main()
