@@ -158,6 +158,7 @@ def test_pool_merges_earlier_runs_and_refuses_duplicates(bench, tmp_path, capsys
     "name, argv",
     [
         ("bench_tracker", ["--help"]),
+        ("bench_extractor", ["--help"]),
         ("eval_diag", ["--help"]),
         ("val_checkpoints", ["--help"]),
         ("figures", ["--help"]),

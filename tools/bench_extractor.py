@@ -47,12 +47,12 @@ def build(model: Path, prec: str, sparse: bool, threads: int | None) -> RideExtr
     return ex
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=(__doc__ or '').splitlines()[0])
     ap.add_argument("--frames", default="../shared/data/scared_d9_640/left")
     ap.add_argument("--model", default=str(packaged_model_dir() / "ride-t.onnx"))
     ap.add_argument("--rounds", type=int, default=3)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     files = sorted(p for p in Path(args.frames).iterdir() if p.suffix in (".jpg", ".png"))[:20]
     imgs = [cv2.imread(str(f)) for f in files]
     print(json.dumps({"load_start": os.getloadavg()}))
