@@ -48,7 +48,7 @@ def build(model: Path, prec: str, sparse: bool, threads: int | None) -> RideExtr
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=(__doc__ or '').splitlines()[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     ap.add_argument("--frames", default="../shared/data/scared_d9_640/left")
     ap.add_argument("--model", default=str(packaged_model_dir() / "ride-t.onnx"))
     ap.add_argument("--rounds", type=int, default=3)

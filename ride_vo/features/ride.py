@@ -308,7 +308,9 @@ def precision_path(model_path: Path, precision: str) -> Path:
         import hashlib
 
         if hashlib.sha256(model_path.read_bytes()).hexdigest() != want:
-            raise InputError(f"precision int8: {q} was quantised from another {model_path.name}; {how}")
+            raise InputError(
+                f"precision int8: {q} was quantised from another {model_path.name}; {how}"
+            )
     return q
 
 
@@ -428,7 +430,9 @@ class RideExtractor:
     def run_network(self, x: np.ndarray) -> list[np.ndarray]:
         return self.session.run(None, {"image": x})
 
-    def sparse_descriptors(self, trunk: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    def sparse_descriptors(
+        self, trunk: np.ndarray, rows: np.ndarray, cols: np.ndarray
+    ) -> np.ndarray:
         """Raw descriptor fields (N, C_D*G) at score-map pixels (rows, cols) from the trunk
         features [C, H'+k-1, W'+k-1]: the head graph on each pixel's k x k trunk window
         (the dense graph's head at those pixels, to float rounding)."""

@@ -131,10 +131,14 @@ def split_descriptor_head(model_path: str | Path) -> tuple[Path, Path]:
             c.output[:] = [renames.get(o, o) for o in c.output]
             new_nodes.append(c)
         outs = [
-            score if o == "score" else helper.make_tensor_value_info(renames[o], TensorProto.FLOAT, [None] * 4)
+            score
+            if o == "score"
+            else helper.make_tensor_value_info(renames[o], TensorProto.FLOAT, [None] * 4)
             for o in outputs
         ]
-        sub_graph = helper.make_graph(new_nodes, f"{g.name or 'ride'}_{out.stem}", [inp], outs, inits)
+        sub_graph = helper.make_graph(
+            new_nodes, f"{g.name or 'ride'}_{out.stem}", [inp], outs, inits
+        )
         sub = helper.make_model(sub_graph, opset_imports=model.opset_import)
         sub.ir_version = model.ir_version
         onnx.checker.check_model(sub)
