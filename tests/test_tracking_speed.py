@@ -193,6 +193,12 @@ def test_auto_precision_is_int8_on_the_cpu_where_the_model_exists(tmp_path, monk
     assert extraction.resolve_precision(cfg, "ride-t") == "int8"
     assert extraction.resolve_precision(replace(cfg, precision="fp32"), "ride-t") == "fp32"
     assert extraction.resolve_precision(cfg, "orb") == ""  # classical: no precision
+    assert TrackerConfig().precision == "auto"  # the default
+    (tmp_path / "ride-t.int8.json").write_text(
+        json.dumps({"quantization": {"calibration_frames": {"source_sha256": "0" * 64}}})
+    )
+    assert extraction.resolve_precision(cfg, "ride-t") == "fp32"  # a stale copy: skipped
+    (tmp_path / "ride-t.int8.json").unlink()
     monkeypatch.setattr(extraction, "_onnx_gpu", lambda: True)
     assert extraction.resolve_precision(cfg, "ride-t") == "fp32"  # the GPU runs fp32
     with pytest.raises(InputError, match="precision"):

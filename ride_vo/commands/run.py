@@ -45,7 +45,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--precision",
         choices=["auto", "fp32", "int8"],
         help="learned features: fp32, int8 (<name>.int8.onnx from `ride-vo export --int8`), "
-        "or auto (int8 on the CPU where that file exists)",
+        "or auto (the default: int8 on the CPU where that file exists, else fp32)",
     )
     p.add_argument("--ground-truth", help="TUM file of ground truth overriding the sequence's own")
     p.add_argument("--no-record", action="store_true", help="do not write run.rrd")

@@ -93,8 +93,9 @@ class TrackerConfig:
     # and leave the core to tracking
     onnx_spinning: bool = False
     # learned features: fp32, int8 (<name>.int8.onnx from `ride-vo export --int8`), or auto
-    # (int8 on the CPU where that file exists, else fp32)
-    precision: str = "fp32"
+    # (the default: int8 on the CPU where that file exists and was made from these exact
+    # fp32 weights, else fp32; docs/benchmarks/tracker.md gives its accuracy)
+    precision: str = "auto"
     # outputs
     record: bool = True
     record_every: int = 1  # log images every N frames

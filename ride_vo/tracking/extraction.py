@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import logging
 from typing import Any
 
 from ride_vo.errors import InputError
 from ride_vo.features import LEARNED
 from ride_vo.tracking.config import TrackerConfig
+
+log = logging.getLogger(__name__)
 
 DEVICES = ("auto", "cpu", "cuda")
 
@@ -97,8 +100,9 @@ PRECISIONS = ("auto", "fp32", "int8")
 
 
 def resolve_precision(cfg: TrackerConfig, name: str) -> str:
-    """fp32 or int8 for a learned extractor ('' for a classical one). ``auto``: int8 on the
-    CPU when ``<name>.int8.onnx`` sits beside the model, else fp32."""
+    """fp32 or int8 for a learned extractor ('' for a classical one). ``auto`` (the
+    default): int8 on the CPU when ``<name>.int8.onnx`` sits beside the model and was
+    quantised from that model file, else fp32 (a stale copy is skipped with a warning)."""
     from ride_vo.features import default_model_path
 
     if name not in LEARNED:
@@ -108,8 +112,18 @@ def resolve_precision(cfg: TrackerConfig, name: str) -> str:
         raise InputError(f"precision {prec!r}: choose from {', '.join(PRECISIONS)}")
     if prec != "auto":
         return prec
-    q = default_model_path(name).with_name(f"{name}.int8.onnx")
-    return "int8" if not use_gpu(getattr(cfg, "device", "auto")) and q.is_file() else "fp32"
+    model = default_model_path(name)
+    q = model.with_name(f"{name}.int8.onnx")
+    if use_gpu(getattr(cfg, "device", "auto")) or not q.is_file():
+        return "fp32"
+    from ride_vo.features.ride import precision_path
+
+    try:
+        precision_path(model, "int8")  # refuses a copy made from other weights
+    except InputError as exc:
+        log.warning("precision auto: %s; running fp32", exc)
+        return "fp32"
+    return "int8"
 
 
 def quiet_session(extractor: Any, cfg: TrackerConfig) -> None:
