@@ -224,9 +224,51 @@ def test_eval_alignment_option_runs_each_learned_method_per_mode():
     args = argparse.Namespace(alignment=["argmax", "continuous"], input_size=320, threads=1)
     out = _learned_options(ms, args)
     assert [m.label for m in out] == ["ride-t:mnn", "ride-t[continuous]:mnn", "sift:mnn"]
+    cache = out[0].options.pop("network_cache")
     assert out[0].options == {"max_keypoints": 100, "input_size": 320, "threads": 1}
     assert out[1].options["alignment"] == "continuous"
+    assert out[1].options["network_cache"] is cache  # the two modes share one network pass
     assert out[2].options == {"max_keypoints": 100}  # classical: untouched
+    one = _learned_options(
+        expand_methods(["ride-t"], ["mnn"]),
+        argparse.Namespace(alignment=["argmax"], input_size=None, threads=1),
+    )
+    assert "network_cache" not in one[0].options  # one mode: nothing to share
+
+
+def test_shared_network_pass_gives_the_same_features(shipped_ride_t, real_crop):
+    """Extractors sharing a NetworkCache run the network once per image and return exactly
+    what extractors of their own return, in each alignment mode."""
+    from ride_vo.features.ride import NetworkCache
+
+    cache = NetworkCache()
+    shared = {
+        a: RideExtractor(
+            shipped_ride_t, max_keypoints=300, threads=1, alignment=a, network_cache=cache
+        )
+        for a in ("argmax", "continuous")
+    }
+    alone = {
+        a: RideExtractor(shipped_ride_t, max_keypoints=300, threads=1, alignment=a)
+        for a in ("argmax", "continuous")
+    }
+    runs = []
+    for ex in shared.values():
+        run = ex.run_network
+        ex.run_network = lambda x, run=run: runs.append(1) or run(x)
+    images = [real_crop, np.ascontiguousarray(np.rot90(real_crop)), real_crop[:, ::-1].copy()]
+    for img in images:
+        for a in ("argmax", "continuous"):
+            f, g = shared[a](img), alone[a](img)
+            for name in ("keypoints", "scores", "descriptors", "orientations"):
+                np.testing.assert_array_equal(getattr(f, name), getattr(g, name))
+    assert len(runs) == len(images)  # the continuous mode never ran the network
+    assert (cache.hits, cache.misses) == (len(images), len(images))
+    other = RideExtractor(shipped_ride_t, max_keypoints=100, threads=1, network_cache=cache)
+    assert len(other(real_crop)) == 100  # other keypoint settings: not a hit
+    assert cache.hits == len(images)
+    with pytest.raises(InputError, match="NetworkCache"):
+        RideExtractor(shipped_ride_t, network_cache={})
 
 
 def test_dense_layout_refuses_continuous_alignment(tmp_path):

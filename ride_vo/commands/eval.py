@@ -231,7 +231,8 @@ def _methods(args):
 
 def _learned_options(ms: list, args) -> list:
     """--alignment and --input-size on the learned methods (classical ones pass as they are);
-    one copy of each learned method per alignment mode."""
+    one copy of each learned method per alignment mode, the copies sharing a NetworkCache
+    (one network pass per image for all the modes)."""
     import dataclasses
 
     from ride_vo.errors import InputError
@@ -247,13 +248,18 @@ def _learned_options(ms: list, args) -> list:
     threads = default_threads() if threads is None else threads
     if threads is not None and threads < 1:
         raise InputError(f"--threads {threads}: must be >= 1")
+    from ride_vo.features.ride import NetworkCache
+
     out = []
     for m in ms:
         if m.name not in LEARNED:
             out.append(m)
             continue
+        cache = NetworkCache() if len(modes) > 1 else None  # the modes share one network pass
         for mode in modes:
             opts = dict(m.options)
+            if cache is not None:
+                opts["network_cache"] = cache
             if size is not None:
                 opts["input_size"] = size
             if threads is not None:

@@ -32,8 +32,10 @@ upright (SiLK) models.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
@@ -314,6 +316,38 @@ def precision_path(model_path: Path, precision: str) -> Path:
     return q
 
 
+class NetworkCache:
+    """One network pass shared by extractors that differ only in ``alignment``.
+
+    Give the same instance to several :class:`RideExtractor` (``network_cache=``): an
+    extractor that finds the same image, model file, precision and keypoint settings in the
+    cache reuses the keypoints and raw descriptor fields, and only its group alignment runs.
+    ``ride-vo eval --alignment argmax continuous`` uses one per learned method, so the two
+    modes cost one network pass. Holds the last ``size`` images (a few MB each at 10,000
+    keypoints); ``hits`` / ``misses`` count lookups."""
+
+    def __init__(self, size: int = 4) -> None:
+        self.size = int(size)
+        self.hits = 0
+        self.misses = 0
+        self._entries: OrderedDict[tuple, tuple] = OrderedDict()
+
+    def get(self, key: tuple) -> tuple | None:
+        value = self._entries.get(key)
+        if value is None:
+            self.misses += 1
+            return None
+        self._entries.move_to_end(key)
+        self.hits += 1
+        return value
+
+    def put(self, key: tuple, value: tuple) -> None:
+        self._entries[key] = value
+        self._entries.move_to_end(key)
+        while len(self._entries) > self.size:
+            self._entries.popitem(last=False)
+
+
 class RideExtractor:
     """RIDE keypoints and descriptors from ``model_path`` (an ONNX file + JSON sidecar).
 
@@ -335,6 +369,8 @@ class RideExtractor:
     alignment: ``"argmax"`` (default: roll by the histogram's argmax, the paper's inference) or ``"continuous"`` (:func:`align_sparse`). A sidecar's "dense"
     layout is accepted too, with argmax alignment only: its graph outputs descriptors
     already aligned by the argmax, not the raw fields a continuous shift needs.
+    network_cache: a :class:`NetworkCache` shared with other extractors of the same model
+    (raw layouts only), so that one network pass serves several alignment modes.
     """
 
     def __init__(
@@ -351,6 +387,7 @@ class RideExtractor:
         alignment: str = "argmax",
         precision: str = "fp32",
         sparse_head: bool = True,
+        network_cache: NetworkCache | None = None,
     ) -> None:
         path = precision_path(Path(model_path), precision)
         if sparse_head and not path.name.endswith(".trunk.onnx"):
@@ -367,6 +404,11 @@ class RideExtractor:
                 "(this graph outputs argmax-aligned descriptors; re-export with the raw layout)"
             )
         self.alignment = alignment
+        if network_cache is not None and not isinstance(network_cache, NetworkCache):
+            raise InputError(
+                f"network_cache: expected a NetworkCache, not {type(network_cache).__name__}"
+            )
+        self.network_cache = network_cache if raw_layout else None
         self.session = make_session(self.model_path, threads, providers)
         self.head_session = None
         if "trunk" in self.meta["outputs"]:
@@ -445,18 +487,40 @@ class RideExtractor:
         out = self.head_session.run(None, {"patches": patches})[0]
         return out.reshape(len(rows), -1)
 
-    def __call__(self, image: np.ndarray) -> Features:
+    def _cache_key(self, image: np.ndarray) -> tuple:
+        img = np.ascontiguousarray(image)
+        digest = hashlib.blake2b(img.data, digest_size=16).digest()
+        settings = (str(self.model_path), self.precision, repr(self.input_size),
+                    self.max_keypoints, self.nms_radius, self.border_margin, self.score_threshold)  # fmt: skip
+        return settings + (img.shape, img.dtype.str, digest)
+
+    def _keypoints_and_raw(self, image: np.ndarray):
+        """(score map, rows, cols, scores, raw fields or None, outputs, image size, net size):
+        everything before the group alignment; from ``network_cache`` when it has them."""
+        key = self._cache_key(image) if self.network_cache is not None else None
+        if key is not None and (hit := self.network_cache.get(key)) is not None:
+            return hit
         x, image_size, net_size = self.preprocess(image)
         outs = dict(zip(self.outputs, self.run_network(x)))
         score = outs["score"][0, 0]
         rows, cols, vals = select_keypoints(
             score, self.max_keypoints, self.nms_radius, self.border_margin, self.score_threshold
         )
-        if "desc_raw" in outs or "trunk" in outs:
-            if "trunk" in outs:
-                raw = self.sparse_descriptors(outs["trunk"][0], rows, cols)
-            else:
-                raw = outs["desc_raw"][0][:, rows, cols].T  # (N, D)
+        raw = None
+        if "trunk" in outs:
+            raw = self.sparse_descriptors(outs["trunk"][0], rows, cols)
+        elif "desc_raw" in outs:
+            raw = np.ascontiguousarray(outs["desc_raw"][0][:, rows, cols].T)  # (N, D)
+        res = (score, rows, cols, vals, raw, outs, image_size, net_size)
+        if key is not None:
+            for a in (score, rows, cols, vals, raw):
+                a.setflags(write=False)  # shared between extractors: read only
+            self.network_cache.put(key, (score, rows, cols, vals, raw, {}, image_size, net_size))
+        return res
+
+    def __call__(self, image: np.ndarray) -> Features:
+        score, rows, cols, vals, raw, outs, image_size, net_size = self._keypoints_and_raw(image)
+        if raw is not None:
             if self.equivariant:
                 orient, desc = align_sparse(raw, self.group_order, self.alignment)
             else:
