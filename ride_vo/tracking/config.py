@@ -124,7 +124,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "ransac_max_iters": 3000,
     },
     # learned features at the image's native size, as on a GPU, instead of the CPU's 320 px:
-    # ~4x the network time; on SCARED d9 (nine samples of frames 1-100, shipped ride-t) the
+    # ~4x the network time; on SCARED d9 (nine samples of frames 1-100, the 4,100 ride-t) the
     # Sim(3) ATE pools to 0.79x SIFT's, against 0.91x at 320 px (docs/benchmarks/tracker.md)
     "native": {"input_size": 0},
 }
