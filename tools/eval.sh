@@ -48,8 +48,10 @@ Examples:
   bash tools/eval.sh --protocol subset --models ride-t --steps rotation_scared runs/eval_sub
   bash tools/eval.sh diag model/ride-t.pt
 
-On the 2-core CPU ride-t at 640x512 takes 6-8 s per image: the full protocol runs for
-several hours per model, the subsets for about an hour.
+On the 2-core CPU, beside a training run, ride-t at 640x512 takes about 3-8 s per image
+(by machine and load): the full protocol runs for a few hours per model, the subsets for
+about an hour, the quick protocol for about 10 minutes (both alignment modes share each
+image's network pass); the full rotation step with both modes took 47 min.
 EOF
 }
 
