@@ -216,10 +216,16 @@ def essential_pose(
     try:
         # distanceThresh: OpenCV's default (50 x the unit baseline) drops every point of a
         # short-baseline pair (endoscope frames move ~1 mm at ~50 mm depth)
-        _, R, t, mask2, _ = cv2.recoverPose(E, p0, p1, K, distanceThresh=1e6, mask=mask.copy())
+        # only MAGSAC++'s inliers: recoverPose triangulates every point it is given and
+        # then drops the masked ones, so the outliers' triangulation is wasted work
+        sel = np.flatnonzero(mask)
+        _, R, t, mask2, _ = cv2.recoverPose(
+            E, p0[sel], p1[sel], K, distanceThresh=1e6, mask=mask[sel].reshape(-1, 1).copy()
+        )
     except cv2.error:
         return fail
-    inl = mask2.reshape(-1) > 0
+    inl = np.zeros(n, bool)
+    inl[sel[mask2.reshape(-1) > 0]] = True
     t = t.reshape(3)
     nt = np.linalg.norm(t)
     if nt < 1e-12 or inl.sum() < 5:

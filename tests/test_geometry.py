@@ -60,6 +60,25 @@ def test_essential_pose_magsac_recovers_known_motion():
     assert rel.inliers[~bad].mean() > 0.8
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_essential_pose_is_recover_pose_on_all_points(seed: int):
+    """essential_pose hands recoverPose only MAGSAC++'s inliers: the same motion and the
+    same in-front points as recoverPose on every correspondence with the inlier mask."""
+    import cv2
+
+    _, _, p0, p1, _ = _views(noise=0.5, outliers=0.3, seed=seed)
+    rel = g.essential_pose(p0, p1, K, threshold_px=1.0, confidence=0.999, max_iters=1000)
+    E, mask = cv2.findEssentialMat(
+        p0, p1, K, method=cv2.USAC_MAGSAC, prob=0.999, threshold=1.0, maxIters=1000
+    )
+    _, R, t, m, _ = cv2.recoverPose(E[:3], p0, p1, K, distanceThresh=1e6, mask=mask.copy())
+    assert rel.ok and rel.n_inliers > 100
+    assert np.allclose(rel.R, R, atol=1e-12)
+    assert np.allclose(rel.t_dir, t.reshape(3) / np.linalg.norm(t), atol=1e-12)
+    assert np.array_equal(rel.inliers, m.reshape(-1) > 0)
+    assert (mask.reshape(-1) == 0).sum() > 30  # MAGSAC++ rejected points: the subset differs
+
+
 def test_essential_pose_fails_cleanly_on_too_few_points():
     rel = g.essential_pose(np.zeros((4, 2)), np.zeros((4, 2)), K)
     assert not rel.ok and rel.n_inliers == 0
