@@ -23,11 +23,13 @@ def _pair(path: Path, **kw):
     return dense, sparse
 
 
-def _assert_same(fa, fb):
+def _assert_same(fa, fb, desc_tol=1e-5, deg_tol=1e-3):
     assert np.array_equal(fa.keypoints, fb.keypoints)
     assert np.abs(fa.scores - fb.scores).max(initial=0) <= 1e-5
-    assert np.abs(fa.descriptors - fb.descriptors).max(initial=0) <= 1e-5
-    assert np.allclose(fa.orientations, fb.orientations, atol=1e-3, equal_nan=True)
+    assert np.abs(fa.descriptors - fb.descriptors).max(initial=0) <= desc_tol
+    assert np.array_equal(np.isnan(fa.orientations), np.isnan(fb.orientations))
+    turn = np.abs((fa.orientations - fb.orientations + 180.0) % 360.0 - 180.0)  # wrap-aware
+    assert np.nanmax(turn, initial=0) <= deg_tol
 
 
 def test_shipped_split_is_current_and_used():
@@ -46,7 +48,15 @@ def test_shipped_split_matches_dense_graph_on_a_real_frame(scared_d9, alignment)
     )
     fa, fb = dense(img), sparse(img)
     assert len(fa.keypoints) > 500
-    _assert_same(fa, fb)
+    # the raw fields, which the split computes (one GEMM instead of the dense conv): equal
+    # to float rounding, relative to their magnitude
+    ra, rb = dense._keypoints_and_raw(img)[4], sparse._keypoints_and_raw(img)[4]
+    assert np.abs(ra - rb).max() <= 1e-6 * np.abs(ra).max()
+    # the continuous angle of a nearly flat histogram amplifies that rounding (about 4x on
+    # this frame: 2.6e-6 in the raw fields, 1.1e-5 in the descriptors, 0.0015 degrees in
+    # the orientation); argmax does not
+    tol = {"desc_tol": 5e-5, "deg_tol": 1e-2} if alignment == "continuous" else {}
+    _assert_same(fa, fb, **tol)
 
 
 def test_export_writes_split_and_a_stale_split_is_ignored(tmp_path):

@@ -1,13 +1,16 @@
 """The ride-t extractor alone, as the tracker configures it on the CPU, variants interleaved.
 
-    python tools/bench_extractor.py [--frames DIR] [--rounds 3] > out.jsonl
+    python tools/bench_extractor.py [--frames DIR] [--rounds 3] [--baseline-model M] > out.jsonl
 
 Every variant runs in this one process (RideExtractor call: BGR -> gray, resize to 320 px,
 network, top-2,000 with NMS radius 2, alignment), on the first 20 frames of DIR (default
 ../shared/data/scared_d9_640/left), onnxruntime threads not spinning, one warm-up call
 each, then ``--rounds`` rounds over the variants; one JSON line per variant with the CPU
 (process) and wall ms per frame of every round, and a last line with the load average.
-The shared machine's load moves the figures: compare rows of one run only.
+``--baseline-model M`` (another export of the same network, e.g. the package's models
+before a change, ``git archive REV ride_vo/models``) adds M's sparse-head variants at one
+thread to the interleaving, so that a change to the exported graphs is timed beside its
+baseline. The shared machine's load moves the figures: compare rows of one run only.
 """
 
 from __future__ import annotations
@@ -52,11 +55,19 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--frames", default="../shared/data/scared_d9_640/left")
     ap.add_argument("--model", default=str(packaged_model_dir() / "ride-t.onnx"))
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--baseline-model", default=None, help="another export to time beside")
     args = ap.parse_args(argv)
     files = sorted(p for p in Path(args.frames).iterdir() if p.suffix in (".jpg", ".png"))[:20]
     imgs = [cv2.imread(str(f)) for f in files]
     print(json.dumps({"load_start": os.getloadavg()}))
-    exs = [build(Path(args.model), p, s, t) for _, p, s, t in VARIANTS]
+    variants = [(name, Path(args.model), *rest) for name, *rest in VARIANTS]
+    if args.baseline_model:
+        variants += [
+            (f"baseline {name}", Path(args.baseline_model), *rest)
+            for name, *rest in VARIANTS
+            if rest[1] and rest[2] == 1
+        ]
+    exs = [build(m, p, s, t) for _, m, p, s, t in variants]
     for ex in exs:
         ex(imgs[0])
     res: list[list[tuple[float, float, int]]] = [[] for _ in exs]
@@ -66,9 +77,9 @@ def main(argv: list[str] | None = None) -> None:
             n = sum(len(ex(im).keypoints) for im in imgs)
             res[i].append(((time.process_time() - c) * 1e3 / len(imgs),
                            (time.perf_counter() - w) * 1e3 / len(imgs), n // len(imgs)))  # fmt: skip
-    for (name, *_), ex, r in zip(VARIANTS, exs, res):
+    for (name, *_), ex, r in zip(variants, exs, res):
         print(json.dumps({
-            "variant": name, "model": ex.model_path.name,
+            "variant": name, "model": str(ex.model_path),
             "cpu_ms": [round(a, 1) for a, _, _ in r], "wall_ms": [round(b, 1) for _, b, _ in r],
             "keypoints": r[0][2],
         }))  # fmt: skip

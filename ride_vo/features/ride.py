@@ -15,8 +15,9 @@ the L2 normalisation.
 Where ``<model>.trunk.onnx`` (and the ``<model>.head.onnx`` its sidecar names) sit beside
 the model, split from this very file by ``ride-vo export`` (:mod:`ride_vo.ride.onnx_split`),
 the network step runs the trunk densely and the descriptor head only on the kept
-keypoints' k x k trunk windows: the same raw fields as the dense graph, to float rounding
-(bit for bit on SCARED frames), without the head's dense cost.
+keypoints' k x k trunk windows (one window gather and two matrix products): the same raw
+fields as the dense graph to float rounding (within 1e-6 of their range on SCARED frames),
+without the head's dense cost.
 
 Coordinates: keypoints are (x, y) in pixels of the image passed in, integer = pixel centre
 (OpenCV). Map pixel (u, v) is network-input pixel (u + border, v + border); after a resize
@@ -416,6 +417,7 @@ class RideExtractor:
             head = self.model_path.with_name(str(self.meta.get("head_model", "")))
             self.head_session = make_session(head, 1, providers)
             self.head_kernel = int(self.meta.get("head_kernel", 5))
+            self.head_input = str(self.meta.get("head_input", "patches"))
         self.max_keypoints = int(max_keypoints)
         self.input_size = input_size
         self.nms_radius = int(nms_radius)
@@ -476,12 +478,20 @@ class RideExtractor:
         self, trunk: np.ndarray, rows: np.ndarray, cols: np.ndarray
     ) -> np.ndarray:
         """Raw descriptor fields (N, C_D*G) at score-map pixels (rows, cols) from the trunk
-        features [C, H'+k-1, W'+k-1]: the head graph on each pixel's k x k trunk window
-        (the dense graph's head at those pixels, to float rounding)."""
+        features (the head graph on each pixel's k x k trunk window: the dense graph's head
+        at those pixels, to float rounding). ``trunk``: [H'+k-1, W'+k-1, C] for a split
+        whose head takes window indices (sidecar ``"head_input": "index"``, see
+        :mod:`ride_vo.ride.onnx_split`), [C, H'+k-1, W'+k-1] for an older split whose head
+        takes [N, C, k, k] patches."""
         k = self.head_kernel
         n_out = self.descriptor_dim
         if len(rows) == 0:
             return np.zeros((0, n_out), np.float32)
+        if self.head_input == "index":
+            dy, dx = np.divmod(np.arange(k * k), k)
+            index = (rows[:, None] + dy) * trunk.shape[1] + (cols[:, None] + dx)
+            feed = {"trunk": trunk[None], "index": index.astype(np.int64)}
+            return self.head_session.run(None, feed)[0].reshape(len(rows), -1)
         win = np.lib.stride_tricks.sliding_window_view(trunk, (k, k), axis=(1, 2))
         patches = np.ascontiguousarray(win[:, rows, cols].transpose(1, 0, 2, 3))  # N, C, k, k
         out = self.head_session.run(None, {"patches": patches})[0]

@@ -5,10 +5,15 @@ The raw graph (``score`` + ``desc_raw``) computes the descriptor head (a 5x5 con
 descriptors are used. The split writes two graphs:
 
 - ``<stem>.trunk.onnx``: ``image`` -> ``score`` (unchanged) and ``trunk``, the backbone
-  features both heads read, [1, C, H' + k - 1, W' + k - 1] (k = the head's kernel size);
-- ``<stem>.head.onnx``: ``patches`` [N, C, k, k] -> ``desc`` [N, C_D * G, 1, 1], the same
-  head convolutions with the same weights, applied to the k x k trunk window of each kept
-  keypoint (score-map pixel (r, c) reads trunk rows r..r+k-1, columns c..c+k-1).
+  features both heads read, channels last: [1, H' + k - 1, W' + k - 1, C] (k = the head's
+  kernel size; the transpose runs inside onnxruntime, at no measurable cost);
+- ``<stem>.head.onnx``: ``trunk`` and ``index`` [N, k * k] (int64 flat pixel indices
+  ``row * (W' + k - 1) + col`` of each kept keypoint's k x k trunk window, rows then
+  columns: score-map pixel (r, c) reads trunk rows r..r+k-1, columns c..c+k-1) ->
+  ``desc`` [N, C_D * G]: a Gather of the N windows and the head's two convolutions as
+  two matrix products (5x5 conv = [N, k*k*C] x [k*k*C, C_h], then ReLU and the 1x1 conv),
+  with the same weights. One GEMM over all keypoints instead of N tiny convolutions and
+  no numpy patch copy: about 3x less CPU time than a conv head on gathered patches.
 
 ``RideExtractor`` uses the pair when ``<stem>.trunk.onnx`` sits beside the model (its
 sidecar names the head file); the outputs equal the raw graph's to float rounding
@@ -70,15 +75,6 @@ def find_descriptor_head(graph) -> tuple[str, str, int]:
     return first.input[0], head_out, int(kh)
 
 
-def _conv_weight(graph, input_name: str):
-    """The weight initializer of the first Conv that reads ``input_name``."""
-    inits = {t.name: t for t in graph.initializer}
-    for n in graph.node:
-        if n.op_type == "Conv" and n.input[0] == input_name and n.input[1] in inits:
-            return inits[n.input[1]]
-    raise ValueError(f"no Conv with a constant weight reads {input_name!r}")
-
-
 def _needed_nodes(graph, outputs: list[str], stop: str) -> list:
     """Nodes (in graph order) needed to compute ``outputs`` from the tensor ``stop``."""
     producers = {o: n for n in graph.node for o in n.output}
@@ -91,6 +87,79 @@ def _needed_nodes(graph, outputs: list[str], stop: str) -> list:
         need.add(id(n))
         todo.extend(n.input)
     return [n for n in graph.node if id(n) in need]
+
+
+def _conv_params(graph, node) -> tuple:
+    """(weight [O, C, kh, kw], bias [O] or None) of a Conv with constant inputs; refuses
+    groups, strides and dilations other than 1 (the head's matrix form assumes none)."""
+    from onnx import numpy_helper
+
+    inits = {t.name: t for t in graph.initializer}
+    for a in node.attribute:
+        if (
+            a.name == "group"
+            and a.i != 1
+            or a.name in ("strides", "dilations")
+            and any(v != 1 for v in a.ints)
+        ):
+            raise ValueError(f"descriptor head conv {node.name}: {a.name} is not 1")
+    if node.input[1] not in inits:
+        raise ValueError(f"descriptor head conv {node.name}: weight is not a constant")
+    w = numpy_helper.to_array(inits[node.input[1]])
+    b = (
+        numpy_helper.to_array(inits[node.input[2]])
+        if len(node.input) > 2 and node.input[2]
+        else None
+    )
+    return w, b
+
+
+def sparse_head_graph(graph, trunk_name: str, head_out: str, k: int, opset_import):
+    """The descriptor head as Gather + two MatMuls (see the module docstring), from the
+    Conv -> Relu -> Conv that reads ``trunk_name`` in the raw graph."""
+    import numpy as np
+    from onnx import TensorProto, helper, numpy_helper
+
+    last = _producer(graph, head_out)
+    first = _producer(graph, _producer(graph, last.input[0]).input[0])
+    w1, b1 = _conv_params(graph, first)
+    w2, b2 = _conv_params(graph, last)
+    if w2.shape[2:] != (1, 1):
+        raise ValueError("descriptor head's last conv is not 1x1")
+    hidden, channels = w1.shape[:2]
+    # rows of the window matrix are (dy, dx, c), as the Gather lays them out
+    w1m = np.ascontiguousarray(w1.transpose(2, 3, 1, 0).reshape(k * k * channels, hidden))
+    w2m = np.ascontiguousarray(w2[:, :, 0, 0].T)
+    consts = [
+        numpy_helper.from_array(np.array([-1, channels], np.int64), "pixels_shape"),
+        numpy_helper.from_array(np.array([-1, k * k * channels], np.int64), "windows_shape"),
+        numpy_helper.from_array(w1m.astype(np.float32), "w_spatial"),
+        numpy_helper.from_array(w2m.astype(np.float32), "w_out"),
+    ]
+    nodes = [
+        helper.make_node("Reshape", ["trunk", "pixels_shape"], ["pixels"]),
+        helper.make_node("Gather", ["pixels", "index"], ["windows_3d"], axis=0),
+        helper.make_node("Reshape", ["windows_3d", "windows_shape"], ["windows"]),
+        helper.make_node("MatMul", ["windows", "w_spatial"], ["hidden_0"]),
+    ]
+    h = "hidden_0"
+    if b1 is not None:
+        consts.append(numpy_helper.from_array(b1.astype(np.float32), "b_spatial"))
+        nodes.append(helper.make_node("Add", [h, "b_spatial"], ["hidden_1"]))
+        h = "hidden_1"
+    nodes.append(helper.make_node("Relu", [h], ["hidden"]))
+    out = "desc" if b2 is None else "desc_0"
+    nodes.append(helper.make_node("MatMul", ["hidden", "w_out"], [out]))
+    if b2 is not None:
+        consts.append(numpy_helper.from_array(b2.astype(np.float32), "b_out"))
+        nodes.append(helper.make_node("Add", [out, "b_out"], ["desc"]))
+    inputs = [
+        helper.make_tensor_value_info("trunk", TensorProto.FLOAT, [1, "H", "W", channels]),
+        helper.make_tensor_value_info("index", TensorProto.INT64, ["N", k * k]),
+    ]
+    outputs = [helper.make_tensor_value_info("desc", TensorProto.FLOAT, ["N", w2.shape[0]])]
+    g = helper.make_graph(nodes, f"{graph.name or 'ride'}_sparse_head", inputs, outputs, consts)
+    return helper.make_model(g, opset_imports=opset_import)
 
 
 def split_descriptor_head(model_path: str | Path) -> tuple[Path, Path]:
@@ -106,48 +175,34 @@ def split_descriptor_head(model_path: str | Path) -> tuple[Path, Path]:
     model = onnx.load(str(model_path))
     g = model.graph
     trunk_name, head_out, k = find_descriptor_head(g)
-    channels = _conv_weight(g, trunk_name).dims[1]
     tp, hp = trunk_path(model_path), head_path(model_path)
     image = next(i for i in g.input if i.name == "image")
     score = next(o for o in g.output if o.name == "score")
-    for out, inp, outputs, renames in (
-        (tp, image, [score.name, trunk_name], {trunk_name: "trunk"}),
-        (
-            hp,
-            helper.make_tensor_value_info("patches", TensorProto.FLOAT, ["N", channels, k, k]),
-            [head_out],
-            {trunk_name: "patches", head_out: "desc"},
-        ),
+    nodes = _needed_nodes(g, [score.name, trunk_name], "image")
+    used = {i for n in nodes for i in n.input}
+    inits = [t for t in g.initializer if t.name in used]
+    new_nodes = []
+    for n in nodes:
+        c = onnx.NodeProto()
+        c.CopyFrom(n)
+        new_nodes.append(c)
+    new_nodes.append(helper.make_node("Transpose", [trunk_name], ["trunk"], perm=[0, 2, 3, 1]))
+    outs = [score, helper.make_tensor_value_info("trunk", TensorProto.FLOAT, [None] * 4)]
+    trunk_graph = helper.make_graph(new_nodes, f"{g.name or 'ride'}_trunk", [image], outs, inits)
+    for out, sub in (
+        (tp, helper.make_model(trunk_graph, opset_imports=model.opset_import)),
+        (hp, sparse_head_graph(g, trunk_name, head_out, k, model.opset_import)),
     ):
-        stop = "image" if out == tp else trunk_name
-        nodes = _needed_nodes(g, outputs, stop)
-        used = {i for n in nodes for i in n.input}
-        inits = [t for t in g.initializer if t.name in used]
-        new_nodes = []
-        for n in nodes:
-            c = onnx.NodeProto()
-            c.CopyFrom(n)
-            c.input[:] = [renames.get(i, i) for i in c.input]
-            c.output[:] = [renames.get(o, o) for o in c.output]
-            new_nodes.append(c)
-        outs = [
-            score
-            if o == "score"
-            else helper.make_tensor_value_info(renames[o], TensorProto.FLOAT, [None] * 4)
-            for o in outputs
-        ]
-        sub_graph = helper.make_graph(
-            new_nodes, f"{g.name or 'ride'}_{out.stem}", [inp], outs, inits
-        )
-        sub = helper.make_model(sub_graph, opset_imports=model.opset_import)
         sub.ir_version = model.ir_version
         onnx.checker.check_model(sub)
         onnx.save(sub, str(out))
     tmeta = dict(meta)
     tmeta["outputs"] = ["score", "trunk"]
     tmeta["output_layout"] = "trunk"
+    tmeta["trunk_layout"] = "NHWC"
     tmeta["head_model"] = hp.name
     tmeta["head_kernel"] = k
+    tmeta["head_input"] = "index"
     tmeta["split_from"] = model_path.name
     tmeta["split_from_sha256"] = file_sha256(model_path)  # a stale split is not used
     tp.with_suffix(".json").write_text(json.dumps(tmeta, indent=2) + "\n")
