@@ -288,3 +288,30 @@ def test_matcher_options_reach_the_matcher():
     assert len(m.match(f, f)) == 0  # a hot softmax: nothing reaches P > 0.9
     m.match_options = {"dual_softmax": {"temperature": 0.1, "descriptor_scale": 1.0}}
     assert len(m.match(f, f)) == 0  # plain cosines at t = 0.1 cannot pass with 2000 rows
+
+
+def test_nms_radius_reaches_the_learned_extractors_only(tmp_path, capsys):
+    """--nms-radius (the tracker's keypoint selection) on the learned methods, not on SIFT;
+    a negative radius is a one-line input error."""
+    import argparse
+
+    from ride_vo.commands.eval import _learned_options
+    from ride_vo.eval.methods import expand_methods
+
+    args = argparse.Namespace(alignment=["argmax"], input_size=320, nms_radius=2, threads=1)
+    ms = _learned_options(
+        expand_methods(["ride-t", "sift"], ["mnn"], False, max_keypoints=50), args
+    )
+    by = {m.name: m for m in ms}
+    assert by["ride-t"].extractor().nms_radius == 2
+    assert "nms_radius" not in by["sift"].options
+    # the radius changes the selection: no two kept keypoints within 2 px of each other
+    f = by["ride-t"].extractor()(cv2.resize(_texture(0), (320, 240)))
+    d = np.abs(f.keypoints[:, None, :] - f.keypoints[None, :, :]).max(axis=2)
+    np.fill_diagonal(d, np.inf)
+    assert len(f.keypoints) > 10 and d.min() > 2
+    p = tmp_path / "img.png"
+    cv2.imwrite(str(p), _texture())
+    rc = _run(["rotation", str(p), "--features", "ride-t", "--nms-radius", "-1", "-q"])
+    err = capsys.readouterr().err
+    assert rc != 0 and "--nms-radius -1" in err and "Traceback" not in err

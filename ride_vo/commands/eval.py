@@ -65,6 +65,12 @@ def _methods_args(p: argparse.ArgumentParser, features: list[str], matchers: lis
         "network (default: the image's own size; the tracker's CPU default is 320)",
     )
     p.add_argument(
+        "--nms-radius",
+        type=int,
+        help="learned extractors: max-pool NMS radius in network-input px before the top-k "
+        "(default 0, none, as in SiLK and the paper; the tracker uses 2)",
+    )
+    p.add_argument(
         "--threads",
         type=int,
         help="learned extractors: onnxruntime intra-op threads (default: $RIDE_VO_THREADS, "
@@ -230,7 +236,7 @@ def _methods(args):
 
 
 def _learned_options(ms: list, args) -> list:
-    """--alignment and --input-size on the learned methods (classical ones pass as they are);
+    """--alignment, --input-size and --nms-radius on the learned methods (classical ones pass as they are);
     one copy of each learned method per alignment mode, the copies sharing a NetworkCache
     (one network pass per image for all the modes)."""
     import dataclasses
@@ -242,6 +248,9 @@ def _learned_options(ms: list, args) -> list:
     size = getattr(args, "input_size", None)
     if size is not None and size < 40:
         raise InputError(f"--input-size {size}: must be at least 40 px")
+    nms = getattr(args, "nms_radius", None)
+    if nms is not None and nms < 0:
+        raise InputError(f"--nms-radius {nms}: must be >= 0")
     from ride_vo.features.ride import default_threads
 
     threads = getattr(args, "threads", None)
@@ -262,6 +271,8 @@ def _learned_options(ms: list, args) -> list:
                 opts["network_cache"] = cache
             if size is not None:
                 opts["input_size"] = size
+            if nms:
+                opts["nms_radius"] = nms
             if threads is not None:
                 opts["threads"] = threads
             tag = ""
@@ -278,8 +289,10 @@ def _match_desc(args) -> str:
     t = args.ds_temperature if args.ds_temperature is not None else 0.1
     th = args.ds_threshold if args.ds_threshold is not None else 0.9
     size = getattr(args, "input_size", None)
+    nms = getattr(args, "nms_radius", None) or 0
     return (
-        f"keypoints: top {args.max_keypoints}; matching: MNN, ratio test {r:g}, "
+        f"keypoints: top {args.max_keypoints}"
+        f"{f' after NMS radius {nms} (learned)' if nms else ''}; matching: MNN, ratio test {r:g}, "
         f"dual-softmax temperature {t:g} threshold {th:g}; learned: "
         f"{'input ' + str(size) + ' px (longest side)' if size else 'full-size input'}, "
         f"alignment {' and '.join(getattr(args, 'alignment', None) or ['argmax'])}"
