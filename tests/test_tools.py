@@ -159,6 +159,7 @@ def test_pool_merges_earlier_runs_and_refuses_duplicates(bench, tmp_path, capsys
     [
         ("bench_tracker", ["--help"]),
         ("bench_extractor", ["--help"]),
+        ("swap_detector", ["--help"]),
         ("eval_diag", ["--help"]),
         ("val_checkpoints", ["--help"]),
         ("figures", ["--help"]),
@@ -219,3 +220,26 @@ def test_train_gpu_runs_on_the_cpu_within_its_limit_and_resumes(tmp_path: Path):
         iterations.append(report.split("iterations: ")[1].split("\n")[0])
     first_end = int(iterations[0].split(" -> ")[1].split()[0])
     assert first_end > 0 and iterations[1].startswith(f"{first_end} -> ")
+
+
+def test_swap_detector_crossed_rows_equal_own_rows_for_one_model(tmp_path, capsys):
+    """The same weights under two names: every (keypoints, descriptors) crossing is the
+    model's own features, so all four rows agree; bad model arguments are one-line errors."""
+    from ride_vo.features import packaged_model_dir
+
+    mod = _load("swap_detector")
+    model = packaged_model_dir() / "ride-t.onnx"
+    sample = Path(__file__).resolve().parents[1] / "sequences" / "synth_gentle" / "left"
+    out = tmp_path / "swap.json"
+    argv = [f"a={model}", f"b={model}", "--images", str(sample), "--frames", "1-4",
+            "--steps", "1", "--json", str(out)]  # fmt: skip
+    assert mod.main(argv) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert len(rows) == 4 and all(r["pairs"] == 3 for r in rows)
+    keys = ("matches", "inliers_1px", "inliers_2px", "inliers_4px")
+    assert rows[0]["matches"] > 50 and rows[0]["inliers_2px"] > 0.5 * rows[0]["matches"]
+    assert all(tuple(r[k] for k in keys) == tuple(rows[0][k] for k in keys) for r in rows)
+    with pytest.raises(SystemExit, match="NAME=PATH"):
+        mod.main(["just-a-path.onnx"])
+    with pytest.raises(SystemExit, match="fewer than 2 images"):
+        mod.main([f"a={model}", "--images", str(tmp_path)])

@@ -1,0 +1,156 @@
+#!/usr/bin/env python
+"""Keypoints of one learned model with the descriptors of another, on consecutive real frames.
+
+    python tools/swap_detector.py A=MODEL.onnx B=OTHER.onnx [--images DIR] [--frames 1-100]
+        [--steps 1 3] [--input-size 320] [--nms-radius 2] [--max-keypoints 2000] [--json OUT]
+
+Separates a checkpoint's detector from its descriptor: for every (keypoint model, descriptor
+model) pair, each model's score map picks the keypoints (as the tracker does: top-k after NMS
+at the given input size) and the other model's descriptor head describes them (its raw fields
+at those map pixels, argmax group alignment). Frames i and i + step of DIR (default the left
+images of ../shared/data/scared_d9_640) are matched by MNN and the matches scored by the
+inliers of a MAGSAC++ fundamental matrix at 1, 2 and 4 px: real motion, no ground truth
+needed. Prints one line per (keypoints, descriptors, step) and writes them to --json.
+
+Both models must be trunk/head splits (``ride-vo export`` writes them) of networks with the
+same border and group order; fp32, one onnxruntime thread.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+THRESHOLDS_PX = (1.0, 2.0, 4.0)
+
+
+def parse_models(items: list[str]) -> dict[str, Path]:
+    out: dict[str, Path] = {}
+    for it in items:
+        name, sep, path = it.partition("=")
+        if not sep or not name or not path:
+            raise SystemExit(f"swap_detector: model {it!r}: expected NAME=PATH.onnx")
+        out[name] = Path(path)
+    return out
+
+
+def network_outputs(ex, image: np.ndarray) -> dict:
+    """Score-map keypoints (rows, cols, scores) and the trunk of one image."""
+    from ride_vo.features.ride import select_keypoints
+
+    x, image_size, net_size = ex.preprocess(image)
+    outs = dict(zip(ex.outputs, ex.run_network(x)))
+    if "trunk" not in outs:
+        raise SystemExit(f"swap_detector: {ex.model_path} is not a trunk/head split")
+    r, c, v = select_keypoints(
+        outs["score"][0, 0], ex.max_keypoints, ex.nms_radius, ex.border_margin,
+        ex.score_threshold,
+    )  # fmt: skip
+    return {"rows": r, "cols": c, "scores": v, "trunk": outs["trunk"][0],
+            "image_size": image_size, "net_size": net_size}  # fmt: skip
+
+
+def crossed_features(kp: dict, desc_ex, desc_out: dict):
+    """Features at ``kp``'s keypoints described by ``desc_ex`` from its own trunk."""
+    from ride_vo.features.base import Features
+    from ride_vo.features.ride import align_sparse, to_image_pixels
+
+    raw = desc_ex.sparse_descriptors(desc_out["trunk"], kp["rows"], kp["cols"])
+    orient, desc = align_sparse(raw, desc_ex.group_order, "argmax")
+    b = desc_ex.border
+    xy = np.stack([kp["cols"] + b, kp["rows"] + b], axis=1).astype(np.float32)
+    return Features(
+        to_image_pixels(xy, kp["net_size"], kp["image_size"]),
+        kp["scores"].astype(np.float32),
+        desc,
+        orient.astype(np.float32) * np.float32(360.0 / desc_ex.group_order),
+        kp["image_size"],
+    )
+
+
+def pair_scores(f0, f1) -> dict[str, float]:
+    from ride_vo.matching import match_mnn
+
+    m = match_mnn(f0, f1)
+    row = {"matches": float(len(m))}
+    p0 = f0.keypoints[m[:, 0]].astype(np.float64)
+    p1 = f1.keypoints[m[:, 1]].astype(np.float64)
+    for th in THRESHOLDS_PX:
+        n = 0
+        if len(m) >= 8:
+            _, mask = cv2.findFundamentalMat(p0, p1, cv2.USAC_MAGSAC, th, 0.999, 1000)
+            n = int(mask.sum()) if mask is not None else 0
+        row[f"inliers_{th:g}px"] = float(n)
+    return row
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
+    ap.add_argument("models", nargs="+", help="NAME=PATH.onnx, two or more")
+    ap.add_argument("--images", default=str(REPO.parent / "shared/data/scared_d9_640/left"))
+    ap.add_argument("--frames", default="1-100", help="FIRST-LAST, 1-based (default 1-100)")
+    ap.add_argument("--steps", type=int, nargs="+", default=[1, 3])
+    ap.add_argument("--input-size", type=int, default=320)
+    ap.add_argument("--nms-radius", type=int, default=2)
+    ap.add_argument("--max-keypoints", type=int, default=2000)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    sys.path.insert(0, str(REPO))
+    from ride_vo.errors import InputError
+    from ride_vo.features.ride import RideExtractor
+
+    models = parse_models(args.models)
+    try:
+        a, b = (int(v) for v in args.frames.split("-"))
+    except ValueError:
+        raise SystemExit(f"swap_detector: --frames {args.frames!r}: expected FIRST-LAST") from None
+    d = Path(args.images)
+    files = (
+        sorted(p for p in d.iterdir() if p.suffix.lower() in (".jpg", ".png")) if d.is_dir() else []
+    )
+    files = files[a - 1 : b]
+    if len(files) < 2:
+        raise SystemExit(f"swap_detector: {d}: fewer than 2 images in frames {args.frames}")
+    images = [cv2.imread(str(p)) for p in files]
+    try:
+        exs = {
+            n: RideExtractor(
+                p,
+                max_keypoints=args.max_keypoints,
+                input_size=args.input_size,
+                nms_radius=args.nms_radius,
+                threads=1,
+            )  # fmt: skip
+            for n, p in models.items()
+        }
+    except InputError as exc:
+        raise SystemExit(f"swap_detector: {exc}") from None
+    outs = {n: [network_outputs(ex, im) for im in images] for n, ex in exs.items()}
+    rows = []
+    for kp_name in exs:
+        for desc_name, desc_ex in exs.items():
+            feats = [crossed_features(k, desc_ex, o)
+                     for k, o in zip(outs[kp_name], outs[desc_name])]  # fmt: skip
+            for step in args.steps:
+                per = [pair_scores(feats[i], feats[i + step]) for i in range(len(feats) - step)]
+                row = {"keypoints": kp_name, "descriptors": desc_name, "step": step,
+                       "pairs": len(per)}  # fmt: skip
+                row.update({k: round(float(np.mean([p[k] for p in per])), 1) for k in per[0]})
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        res = {"command": " ".join(sys.argv), "models": {k: str(v) for k, v in models.items()},
+               "images": str(d), "frames": args.frames, "rows": rows}  # fmt: skip
+        Path(args.json).write_text(json.dumps(res, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
