@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -147,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         res = {"command": " ".join(sys.argv), "models": {k: str(v) for k, v in models.items()},
-               "images": str(d), "frames": args.frames, "rows": rows}  # fmt: skip
+               "images": os.path.relpath(d.resolve(), REPO), "frames": args.frames, "rows": rows}  # fmt: skip
         Path(args.json).write_text(json.dumps(res, indent=1) + "\n")
     return 0
 
