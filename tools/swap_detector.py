@@ -2,7 +2,8 @@
 """Keypoints of one learned model with the descriptors of another, on consecutive real frames.
 
     python tools/swap_detector.py A=MODEL.onnx B=OTHER.onnx [--images DIR] [--frames 1-100]
-        [--steps 1 3] [--input-size 320] [--nms-radius 2] [--max-keypoints 2000] [--json OUT]
+        [--steps 1 3] [--input-size 320] [--nms-radius 2] [--max-keypoints 2000] [--no-cross]
+        [--json OUT]
 
 Separates a checkpoint's detector from its descriptor: for every (keypoint model, descriptor
 model) pair, each model's score map picks the keypoints (as the tracker does: top-k after NMS
@@ -10,7 +11,8 @@ at the given input size) and the other model's descriptor head describes them (i
 at those map pixels, argmax group alignment). Frames i and i + step of DIR (default the left
 images of ../shared/data/scared_d9_640) are matched by MNN and the matches scored by the
 inliers of a MAGSAC++ fundamental matrix at 1, 2 and 4 px: real motion, no ground truth
-needed. Prints one line per (keypoints, descriptors, step) and writes them to --json.
+needed. Prints one line per (keypoints, descriptors, step) and writes them to --json;
+``--no-cross`` keeps each model's own pairing (a learning curve over checkpoints).
 
 Both models must be trunk/head splits (``ride-vo export`` writes them) of networks with the
 same border and group order; fp32, one onnxruntime thread.
@@ -100,6 +102,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--input-size", type=int, default=320)
     ap.add_argument("--nms-radius", type=int, default=2)
     ap.add_argument("--max-keypoints", type=int, default=2000)
+    ap.add_argument(
+        "--no-cross", action="store_true", help="each model's own keypoints and descriptors only"
+    )
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     sys.path.insert(0, str(REPO))
@@ -136,6 +141,8 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for kp_name in exs:
         for desc_name, desc_ex in exs.items():
+            if args.no_cross and desc_name != kp_name:
+                continue
             feats = [crossed_features(k, desc_ex, o)
                      for k, o in zip(outs[kp_name], outs[desc_name])]  # fmt: skip
             for step in args.steps:
