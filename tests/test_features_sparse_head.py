@@ -148,3 +148,19 @@ def test_int8_export_keeps_the_score_tail_float_and_quantises_the_trunk(tmp_path
     assert not q.exists() and not qt.exists()
     with pytest.raises(InputError, match="missing"):
         RideExtractor(p, precision="int8")
+
+
+def test_an_older_split_is_not_used_and_is_refused_when_named(tmp_path):
+    """A split whose sidecar predates the gather/GEMM head (no ``head_input``): the
+    extractor runs the dense graph instead, and naming its trunk file is an input error."""
+    from ride_vo.errors import InputError
+
+    for name in ("ride-t.onnx", "ride-t.json", "ride-t.trunk.onnx", "ride-t.head.onnx"):
+        shutil.copy(SHIPPED.with_name(name), tmp_path / name)
+    side = json.loads(SHIPPED.with_name("ride-t.trunk.json").read_text())
+    assert side.pop("head_input") == "index"
+    (tmp_path / "ride-t.trunk.json").write_text(json.dumps(side))
+    assert sparse_head_split(tmp_path / "ride-t.onnx") is None
+    assert RideExtractor(tmp_path / "ride-t.onnx").model_path == tmp_path / "ride-t.onnx"
+    with pytest.raises(InputError, match="older export"):
+        RideExtractor(tmp_path / "ride-t.trunk.onnx")

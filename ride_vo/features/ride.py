@@ -272,7 +272,8 @@ def make_session(model_path: str | Path, threads: int | None = None, providers: 
 
 def sparse_head_split(model_path: Path) -> Path | None:
     """``<stem>.trunk.onnx`` beside ``model_path`` when it was split from this very file
-    (its sidecar's ``split_from_sha256``, see :mod:`ride_vo.ride.onnx_split`), else None."""
+    (its sidecar's ``split_from_sha256``, see :mod:`ride_vo.ride.onnx_split`) in the current
+    form (``"head_input": "index"``), else None: the dense graph runs instead."""
     import hashlib
 
     trunk = model_path.with_name(model_path.stem + ".trunk.onnx")
@@ -280,10 +281,12 @@ def sparse_head_split(model_path: Path) -> Path | None:
     if not (trunk.is_file() and side.is_file() and model_path.is_file()):
         return None
     try:
-        want = json.loads(side.read_text()).get("split_from_sha256")
+        meta = json.loads(side.read_text())
     except json.JSONDecodeError:
         return None
-    if want != hashlib.sha256(model_path.read_bytes()).hexdigest():
+    if meta.get("head_input") != "index":
+        return None  # an older split (a conv head on copied patches): re-export to use one
+    if meta.get("split_from_sha256") != hashlib.sha256(model_path.read_bytes()).hexdigest():
         return None
     return trunk
 
@@ -413,11 +416,16 @@ class RideExtractor:
         self.session = make_session(self.model_path, threads, providers)
         self.head_session = None
         if "trunk" in self.meta["outputs"]:
+            if self.meta.get("head_input") != "index":
+                raise InputError(
+                    f"model {self.model_path}: a trunk/head split of an older export (its "
+                    "head takes copied patches); re-split it with `ride-vo export "
+                    f"{self.meta.get('split_from', 'MODEL.onnx')}`"
+                )
             # one thread: a small batched GEMM, and no idle pool threads to spin
             head = self.model_path.with_name(str(self.meta.get("head_model", "")))
             self.head_session = make_session(head, 1, providers)
             self.head_kernel = int(self.meta.get("head_kernel", 5))
-            self.head_input = str(self.meta.get("head_input", "patches"))
         self.max_keypoints = int(max_keypoints)
         self.input_size = input_size
         self.nms_radius = int(nms_radius)
@@ -478,24 +486,17 @@ class RideExtractor:
         self, trunk: np.ndarray, rows: np.ndarray, cols: np.ndarray
     ) -> np.ndarray:
         """Raw descriptor fields (N, C_D*G) at score-map pixels (rows, cols) from the trunk
-        features (the head graph on each pixel's k x k trunk window: the dense graph's head
-        at those pixels, to float rounding). ``trunk``: [H'+k-1, W'+k-1, C] for a split
-        whose head takes window indices (sidecar ``"head_input": "index"``, see
-        :mod:`ride_vo.ride.onnx_split`), [C, H'+k-1, W'+k-1] for an older split whose head
-        takes [N, C, k, k] patches."""
+        features [H'+k-1, W'+k-1, C] (channels last): the head graph gathers each pixel's
+        k x k trunk window by flat index and applies the head as two matrix products
+        (:mod:`ride_vo.ride.onnx_split`), the dense graph's head at those pixels to float
+        rounding."""
         k = self.head_kernel
-        n_out = self.descriptor_dim
         if len(rows) == 0:
-            return np.zeros((0, n_out), np.float32)
-        if self.head_input == "index":
-            dy, dx = np.divmod(np.arange(k * k), k)
-            index = (rows[:, None] + dy) * trunk.shape[1] + (cols[:, None] + dx)
-            feed = {"trunk": trunk[None], "index": index.astype(np.int64)}
-            return self.head_session.run(None, feed)[0].reshape(len(rows), -1)
-        win = np.lib.stride_tricks.sliding_window_view(trunk, (k, k), axis=(1, 2))
-        patches = np.ascontiguousarray(win[:, rows, cols].transpose(1, 0, 2, 3))  # N, C, k, k
-        out = self.head_session.run(None, {"patches": patches})[0]
-        return out.reshape(len(rows), -1)
+            return np.zeros((0, self.descriptor_dim), np.float32)
+        dy, dx = np.divmod(np.arange(k * k), k)
+        index = (rows[:, None] + dy) * trunk.shape[1] + (cols[:, None] + dx)
+        feed = {"trunk": trunk[None], "index": index.astype(np.int64)}
+        return self.head_session.run(None, feed)[0].reshape(len(rows), -1)
 
     def _cache_key(self, image: np.ndarray) -> tuple:
         img = np.ascontiguousarray(image)
