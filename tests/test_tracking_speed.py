@@ -221,3 +221,24 @@ def test_learned_extractor_threads_do_not_spin(tmp_path):
     t = Tracker(open_sequence(root), cfg, tmp_path / "b")
     with pytest.raises(RuntimeError):  # onnxruntime's default: the key is not set at all
         t.extractor.session.get_session_options().get_session_config_entry(key)
+
+
+def test_onnx_threads_setting_reaches_the_extractor_session(tmp_path):
+    """``onnx_threads`` sets onnxruntime's intra-op threads, sleeping or spinning; 0 keeps
+    onnxruntime's default; a negative count is an input error."""
+    from ride_vo.features import default_model_path
+    from ride_vo.tracker import Tracker
+
+    if not default_model_path("ride-t").is_file():
+        pytest.skip("no ride-t model")
+    root, _ = make_sequence(tmp_path / "seq", n_frames=2)
+    for spin in (False, True):
+        cfg = TrackerConfig(features="ride-t", record=False, onnx_threads=1, onnx_spinning=spin)
+        t = Tracker(open_sequence(root), cfg, tmp_path / f"s{spin}")
+        assert t.extractor.session.get_session_options().intra_op_num_threads == 1
+    t = Tracker(open_sequence(root), TrackerConfig(features="ride-t", record=False), tmp_path / "d")
+    assert t.extractor.session.get_session_options().intra_op_num_threads == 0
+    with pytest.raises(InputError, match="onnx_threads"):
+        Tracker(
+            open_sequence(root), TrackerConfig(features="ride-t", onnx_threads=-1), tmp_path / "e"
+        )

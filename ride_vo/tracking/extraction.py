@@ -93,6 +93,11 @@ def extractor_options(cfg: TrackerConfig, name: str, size: int | None) -> dict[s
         device = getattr(cfg, "device", "auto")
         if device != "auto":
             opts["providers"] = providers_for(use_gpu(device))
+        threads = int(getattr(cfg, "onnx_threads", 0) or 0)
+        if threads < 0:
+            raise InputError(f"onnx_threads {threads}: must be >= 0 (0: onnxruntime's default)")
+        if threads:
+            opts["threads"] = threads
     return opts
 
 
@@ -140,6 +145,10 @@ def quiet_session(extractor: Any, cfg: TrackerConfig) -> None:
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     so.add_session_config_entry("session.inter_op.allow_spinning", "0")
+    threads = int(getattr(cfg, "onnx_threads", 0) or 0)
+    if threads > 0:
+        so.intra_op_num_threads = threads
+        so.inter_op_num_threads = 1
     extractor.session = ort.InferenceSession(
         str(extractor.model_path), so, providers=old.get_providers()
     )
