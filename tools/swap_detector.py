@@ -137,21 +137,23 @@ def main(argv: list[str] | None = None) -> int:
         }
     except InputError as exc:
         raise SystemExit(f"swap_detector: {exc}") from None
-    outs = {n: [network_outputs(ex, im) for im in images] for n, ex in exs.items()}
+    combos = [(k, d) for k in exs for d in exs if not args.no_cross or k == d]
+    # image by image, so that only one image's trunks are held (a trunk is ~16 MB at 320 px)
+    feats: dict[tuple[str, str], list] = {c: [] for c in combos}
+    for im in images:
+        outs = {n: network_outputs(ex, im) for n, ex in exs.items()}
+        for kp_name, desc_name in combos:
+            f = crossed_features(outs[kp_name], exs[desc_name], outs[desc_name])
+            feats[(kp_name, desc_name)].append(f)
     rows = []
-    for kp_name in exs:
-        for desc_name, desc_ex in exs.items():
-            if args.no_cross and desc_name != kp_name:
-                continue
-            feats = [crossed_features(k, desc_ex, o)
-                     for k, o in zip(outs[kp_name], outs[desc_name])]  # fmt: skip
-            for step in args.steps:
-                per = [pair_scores(feats[i], feats[i + step]) for i in range(len(feats) - step)]
-                row = {"keypoints": kp_name, "descriptors": desc_name, "step": step,
-                       "pairs": len(per)}  # fmt: skip
-                row.update({k: round(float(np.mean([p[k] for p in per])), 1) for k in per[0]})
-                rows.append(row)
-                print(json.dumps(row), flush=True)
+    for (kp_name, desc_name), fs in feats.items():
+        for step in args.steps:
+            per = [pair_scores(fs[i], fs[i + step]) for i in range(len(fs) - step)]
+            row = {"keypoints": kp_name, "descriptors": desc_name, "step": step,
+                   "pairs": len(per)}  # fmt: skip
+            row.update({k: round(float(np.mean([p[k] for p in per])), 1) for k in per[0]})
+            rows.append(row)
+            print(json.dumps(row), flush=True)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         res = {"command": " ".join(sys.argv), "models": {k: str(v) for k, v in models.items()},
