@@ -36,6 +36,13 @@ VARIANTS = [
 ]
 
 
+def _shown(path: Path) -> str:
+    """A model path as the JSON records it: relative to the repository when inside it."""
+    repo = Path(__file__).resolve().parents[1]
+    p = Path(path).resolve()
+    return str(p.relative_to(repo)) if p.is_relative_to(repo) else str(path)
+
+
 def build(model: Path, prec: str, sparse: bool, threads: int | None) -> RideExtractor:
     ex = RideExtractor(
         model, max_keypoints=2000, input_size=320, nms_radius=2, precision=prec,
@@ -79,7 +86,7 @@ def main(argv: list[str] | None = None) -> None:
                            (time.perf_counter() - w) * 1e3 / len(imgs), n // len(imgs)))  # fmt: skip
     for (name, *_), ex, r in zip(variants, exs, res):
         print(json.dumps({
-            "variant": name, "model": str(ex.model_path),
+            "variant": name, "model": _shown(ex.model_path),
             "cpu_ms": [round(a, 1) for a, _, _ in r], "wall_ms": [round(b, 1) for _, b, _ in r],
             "keypoints": r[0][2],
         }))  # fmt: skip
