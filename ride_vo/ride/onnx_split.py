@@ -181,12 +181,8 @@ def split_descriptor_head(model_path: str | Path) -> tuple[Path, Path]:
     nodes = _needed_nodes(g, [score.name, trunk_name], "image")
     used = {i for n in nodes for i in n.input}
     inits = [t for t in g.initializer if t.name in used]
-    new_nodes = []
-    for n in nodes:
-        c = onnx.NodeProto()
-        c.CopyFrom(n)
-        new_nodes.append(c)
-    new_nodes.append(helper.make_node("Transpose", [trunk_name], ["trunk"], perm=[0, 2, 3, 1]))
+    # make_graph copies the nodes; the trunk's features leave channels last
+    new_nodes = [*nodes, helper.make_node("Transpose", [trunk_name], ["trunk"], perm=[0, 2, 3, 1])]
     outs = [score, helper.make_tensor_value_info("trunk", TensorProto.FLOAT, [None] * 4)]
     trunk_graph = helper.make_graph(new_nodes, f"{g.name or 'ride'}_trunk", [image], outs, inits)
     for out, sub in (
@@ -199,7 +195,6 @@ def split_descriptor_head(model_path: str | Path) -> tuple[Path, Path]:
     tmeta = dict(meta)
     tmeta["outputs"] = ["score", "trunk"]
     tmeta["output_layout"] = "trunk"
-    tmeta["trunk_layout"] = "NHWC"
     tmeta["head_model"] = hp.name
     tmeta["head_kernel"] = k
     tmeta["head_input"] = "index"

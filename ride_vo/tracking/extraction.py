@@ -93,12 +93,17 @@ def extractor_options(cfg: TrackerConfig, name: str, size: int | None) -> dict[s
         device = getattr(cfg, "device", "auto")
         if device != "auto":
             opts["providers"] = providers_for(use_gpu(device))
-        threads = int(getattr(cfg, "onnx_threads", 0) or 0)
-        if threads < 0:
-            raise InputError(f"onnx_threads {threads}: must be >= 0 (0: onnxruntime's default)")
-        if threads:
+        if threads := onnx_threads(cfg):
             opts["threads"] = threads
     return opts
+
+
+def onnx_threads(cfg: TrackerConfig) -> int:
+    """The learned extractor's onnxruntime intra-op threads (0: onnxruntime's default)."""
+    threads = int(getattr(cfg, "onnx_threads", 0) or 0)
+    if threads < 0:
+        raise InputError(f"onnx_threads {threads}: must be >= 0 (0: onnxruntime's default)")
+    return threads
 
 
 PRECISIONS = ("auto", "fp32", "int8")
@@ -145,8 +150,7 @@ def quiet_session(extractor: Any, cfg: TrackerConfig) -> None:
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     so.add_session_config_entry("session.inter_op.allow_spinning", "0")
-    threads = int(getattr(cfg, "onnx_threads", 0) or 0)
-    if threads > 0:
+    if threads := onnx_threads(cfg):
         so.intra_op_num_threads = threads
         so.inter_op_num_threads = 1
     extractor.session = ort.InferenceSession(
