@@ -41,6 +41,40 @@ def test_cycle_labels():
     assert losses.cycle_labels(ia, ib, nn_ab, nn_ba).tolist() == [0.0, 0.0, 1.0]
 
 
+def test_confidence_keypoint_labels_are_the_round_trips_dual_softmax_probability():
+    g = torch.Generator().manual_seed(1)
+    da = torch.nn.functional.normalize(torch.randn(12, 8, generator=g), dim=1)
+    db = torch.cat([da[:6], torch.nn.functional.normalize(torch.randn(6, 8, generator=g), dim=1)])
+    ia = torch.tensor([0, 1, 2, 6, 7])
+    ib = torch.tensor([0, 1, 2, 9, 8])  # three exact copies, two random pairs
+    _, nn_ab, nn_ba, nll = losses.description_loss(da, db, ia, ib, 20.0, per_pair=True)
+    cycle = losses.cycle_labels(ia, ib, nn_ab, nn_ba)
+    assert cycle[:3].tolist() == [1.0, 1.0, 1.0]
+    s = da @ db.t() * 20
+    p = (torch.softmax(s, 1) * torch.softmax(s, 0))[ia, ib]
+    conf = losses.keypoint_labels(cycle, nll, "confidence")
+    assert torch.allclose(conf, cycle * p, atol=1e-5)
+    assert torch.all((conf >= 0) & (conf <= cycle)) and torch.all(conf[:3] > 0)
+    assert torch.equal(losses.keypoint_labels(cycle, nll, "cycle"), cycle)
+    with pytest.raises(ValueError, match="keypoint target"):
+        losses.keypoint_labels(cycle, nll, "soft")
+
+
+def test_pair_losses_keypoint_target_changes_only_the_keypoint_term():
+    g = torch.Generator().manual_seed(2)
+    raw_a = torch.randn(4, 8, 30, generator=g)
+    raw_b = raw_a + 0.3 * torch.randn(4, 8, 30, generator=g)
+    la, lb = torch.randn(30, generator=g), torch.randn(30, generator=g)
+    ia = ib = torch.arange(20)
+    rot = torch.zeros(20, dtype=torch.long)
+    t_cycle = losses.pair_losses(la, lb, raw_a, raw_b, ia, ib, rot)
+    t_conf = losses.pair_losses(la, lb, raw_a, raw_b, ia, ib, rot, keypoint_target="confidence")
+    for k in ("orientation", "description", "positives"):
+        assert torch.allclose(t_cycle[k], t_conf[k])
+    assert t_cycle["positives"] > 0
+    assert not torch.allclose(t_cycle["keypoint"], t_conf["keypoint"])
+
+
 def test_rot90_has_target_shift_2():
     size = 40
     h_ab = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, size - 1.0], [0.0, 0.0, 1.0]])  # rot90 CCW

@@ -91,6 +91,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--block", type=int, default=2048, help="score-matrix rows per block")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
+        "--keypoint-target",
+        choices=["cycle", "confidence"],
+        default="cycle",
+        help="L_K's labels: 1 where the descriptor's round trip is right (cycle, the paper "
+        "and SiLK) or that round trip's dual-softmax probability (confidence)",
+    )
+    p.add_argument(
         "--crop",
         type=_crop_box,
         default="auto",
@@ -206,6 +213,7 @@ def main(args: argparse.Namespace) -> int:
         seed=args.seed,
         rotation_deg=args.rotation,
         orientation_target=args.orientation_target,
+        keypoint_target=args.keypoint_target,
         val_every=args.val_every,
         val_pairs=args.val_pairs,
         best_by=args.best_by,

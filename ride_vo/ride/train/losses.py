@@ -23,7 +23,10 @@ of B relative to A at each correspondence (e2cnn: B's fields are A's rolled by +
 * ``keypoint_loss``: BCE of the score logits against the cycle-consistency labels (a
   correspondence is positive when A's and B's mutual nearest neighbours are each other and
   equal the ground truth), over the pixels that have a correspondence, A's and B's terms
-  summed.
+  summed. That is SiLK's and the paper's target (``keypoint_target="cycle"``). With
+  ``keypoint_target="confidence"`` the label of a correct round trip is the dual-softmax
+  probability ``P(i_A, i_B)`` of the correspondence (detached) instead of 1, so the score
+  ranks pixels by how distinctive their correct match is, not only whether it is correct.
 """
 
 from __future__ import annotations
@@ -208,15 +211,18 @@ def description_loss(
     inv_temp: float = 20.0,
     block: int = 2048,
     method: str = "fused",
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """NLL of the dual-softmax at the correspondences; also returns (nn_ab, nn_ba).
+    per_pair: bool = False,
+):
+    """NLL of the dual-softmax at the correspondences; also returns (nn_ab, nn_ba), and
+    with ``per_pair`` the [M] NLL of each correspondence last.
 
     -log P(i, j) = row_lse(i) + col_lse(j) - 2 S(i, j).
     """
     row_lse, col_lse, nn_ab, nn_ba = dual_softmax_stats(da, db, inv_temp, block, method)
     s_pos = (da[ia] * db[ib]).sum(1) * inv_temp
     nll = row_lse[ia] + col_lse[ib] - 2 * s_pos
-    return nll.mean() if ia.numel() else da.sum() * 0.0, nn_ab, nn_ba
+    mean = nll.mean() if ia.numel() else da.sum() * 0.0
+    return (mean, nn_ab, nn_ba, nll) if per_pair else (mean, nn_ab, nn_ba)
 
 
 def cycle_labels(
@@ -224,6 +230,20 @@ def cycle_labels(
 ) -> torch.Tensor:
     """[M] float: 1 where MNN(i_A) = i_B and MNN(i_B) = i_A (the round trip is right)."""
     return ((nn_ab[ia] == ib) & (nn_ba[ib] == ia)).float()
+
+
+KEYPOINT_TARGETS = ("cycle", "confidence")
+
+
+def keypoint_labels(cycle: torch.Tensor, nll: torch.Tensor, target: str = "cycle") -> torch.Tensor:
+    """[M] labels of the correspondences: ``cycle`` (0/1 round trips, SiLK) or
+    ``confidence`` (the round trip times ``P = exp(-nll)``, the dual-softmax probability of
+    the ground-truth pair, in [0, 1], no gradient)."""
+    if target == "cycle":
+        return cycle
+    if target == "confidence":
+        return cycle * torch.exp(-nll.detach().float()).clamp(0.0, 1.0)
+    raise ValueError(f"keypoint target {target!r} is not one of {KEYPOINT_TARGETS}")
 
 
 def keypoint_loss(
@@ -253,6 +273,7 @@ def pair_losses(
     block: int = 2048,
     rot_frac: torch.Tensor | None = None,
     orientation_target: str = "discrete",
+    keypoint_target: str = "cycle",
 ) -> dict[str, torch.Tensor]:
     """All three losses for one pair.
 
@@ -261,7 +282,9 @@ def pair_losses(
     inference); B at each correspondence by A's orientation there plus the ground-truth
     shift, elsewhere by its own estimate. For G = 1 (SiLK) nothing is rolled and L_O = 0.
     ``orientation_target``: "discrete" (the paper) or "continuous" (needs ``rot_frac``).
-    Returns {"orientation", "description", "keypoint", "positives" (fraction)}.
+    ``keypoint_target``: "cycle" (the paper) or "confidence" (see ``keypoint_labels``).
+    Returns {"orientation", "description", "keypoint", "positives" (fraction of correct
+    round trips, whichever target)}.
     """
     G = raw_a.shape[1]
     with torch.no_grad():
@@ -270,8 +293,9 @@ def pair_losses(
         ob[ib] = (oa[ia] + rot) % G
     da = aligned_descriptors(raw_a, oa)
     db = aligned_descriptors(raw_b, ob)
-    l_d, nn_ab, nn_ba = description_loss(da, db, ia, ib, inv_temp, block)
-    labels = cycle_labels(ia, ib, nn_ab, nn_ba)
+    l_d, nn_ab, nn_ba, nll = description_loss(da, db, ia, ib, inv_temp, block, per_pair=True)
+    cycle = cycle_labels(ia, ib, nn_ab, nn_ba)
+    labels = keypoint_labels(cycle, nll, keypoint_target)
     l_k = keypoint_loss(logits_a, logits_b, ia, ib, labels)
     if G > 1:
         l_o = orientation_loss(raw_a[0], raw_b[0], ia, ib, rot, rot_frac, orientation_target)
@@ -281,5 +305,5 @@ def pair_losses(
         "orientation": l_o,
         "description": l_d,
         "keypoint": l_k,
-        "positives": labels.mean() if labels.numel() else labels.sum(),
+        "positives": cycle.mean() if cycle.numel() else cycle.sum(),
     }

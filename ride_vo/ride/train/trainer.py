@@ -74,6 +74,7 @@ class TrainConfig:
     seed: int = 0
     rotation_deg: float = 22.5
     orientation_target: str = "discrete"  # "discrete" (the paper) or "continuous"
+    keypoint_target: str = "cycle"  # "cycle" (the paper, SiLK) or "confidence"
     val_every: int = 500
     val_pairs: int = 8
     val_topk: int = 500
@@ -335,8 +336,9 @@ def batch_losses(model, batch: Batch, tc: TrainConfig, autocast) -> dict[str, to
             split_outputs(logits.float(), raw.float(), nb), batch.ia, batch.ib, batch.rot, fracs
         ):
             t = losses.pair_losses(
-                la, lb, ra, rb, ia, ib, rot, tc.inv_temp, tc.block, frac, tc.orientation_target
-            )
+                la, lb, ra, rb, ia, ib, rot, tc.inv_temp, tc.block, frac,
+                tc.orientation_target, tc.keypoint_target,
+            )  # fmt: skip
             for k, v in t.items():
                 terms.setdefault(k, []).append(v)
     out = {k: torch.stack(v).mean() for k, v in terms.items()}
