@@ -12,8 +12,9 @@ the cosine of their +-1 bit vectors, 1 - 2 * hamming / bits.
 
 Memory is bounded: the N0 x N1 score matrix is never formed; rows are processed in blocks
 of about ``block_elements`` (default 2**23, ~32 MB of float32 per block), so 10000 x 10000
-runs in a few hundred MB at most. Binary descriptors are compared by OpenCV's popcount
-brute force (cv2.batchDistance; ties go to the lower index, as numpy's argmax does).
+runs in a few hundred MB at most. Binary descriptors are compared exactly by
+:mod:`ride_vo.hamming` (an int8 matrix product on onnxruntime; ties go to the lower index,
+as numpy's argmax does).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ride_vo import hamming
 from ride_vo.features.base import Features
 
 METHODS = ("mnn", "ratio", "dual_softmax")
@@ -115,27 +117,25 @@ def _pm1(d: np.ndarray) -> np.ndarray:
     return bits
 
 
+def _rows_per_block(n1: int, block_elements: int | None) -> int:
+    return max(1, int(block_elements or DEFAULT_BLOCK_ELEMENTS) // max(n1, 1))
+
+
 def _blocks(n0: int, n1: int, block_elements: int | None) -> Iterator[tuple[int, int]]:
-    per = max(1, int(block_elements or DEFAULT_BLOCK_ELEMENTS) // max(n1, 1))
+    per = _rows_per_block(n1, block_elements)
     for r0 in range(0, n0, per):
         yield r0, min(n0, r0 + per)
 
 
-def _hamming_knn(d0: np.ndarray, d1: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """The k nearest rows of d1 for each row of d0 by Hamming distance (OpenCV's popcount
-    brute force; ties go to the lower index, as argmax does): (N0, k) int64 indices and
-    float32 distances in bits, distance inf where d1 has fewer than k rows."""
-    n0, n1 = len(d0), len(d1)
-    kk = min(k, n1)
-    dist, idx = cv2.batchDistance(
-        np.ascontiguousarray(d0), np.ascontiguousarray(d1), cv2.CV_32S,
-        normType=cv2.NORM_HAMMING, K=kk,
-    )  # fmt: skip
-    D = np.full((n0, k), np.inf, np.float32)
-    I = np.zeros((n0, k), np.int64)
-    D[:, :kk] = dist.reshape(n0, kk)
-    I[:, :kk] = idx.reshape(n0, kk)
-    return I, D
+def _hamming_knn(
+    d0: np.ndarray,
+    d1: np.ndarray,
+    k: int,
+    columns: bool = False,
+    block_elements: int | None = None,
+) -> Any:
+    """:func:`ride_vo.hamming.knn` with this module's row blocks."""
+    return hamming.knn(d0, d1, k, columns, rows_per_block=_rows_per_block(len(d1), block_elements))
 
 
 def _is_binary(d0: np.ndarray, d1: np.ndarray) -> bool:
@@ -200,8 +200,8 @@ def match_mnn(
     d0, d1 = _descriptors(f0), _descriptors(f1)
     if _is_binary(d0, d1) and len(d0) and len(d1):
         # Hamming by popcount, the same pairs as the float path: a few ms for 2,000 x 2,000
-        (row_arg,), (row_dist,) = (a.T for a in _hamming_knn(d0, d1, 1))
-        col_arg = _hamming_knn(d1, d0, 1)[0][:, 0]
+        I, D, col_arg = _hamming_knn(d0, d1, 1, columns=True, block_elements=block_elements)
+        row_arg, row_dist = I[:, 0], D[:, 0]
         i = np.flatnonzero(col_arg[row_arg] == np.arange(len(d0)))
         dist = row_dist[i]
         if max_distance is not None:
@@ -236,14 +236,10 @@ def match_ratio(
     Scores: the ratios d1 / d2."""
     d0_, d1_ = _descriptors(f0), _descriptors(f1)
     if _is_binary(d0_, d1_) and len(d0_) and len(d1_):
-        idx, dist = _hamming_knn(d0_, d1_, 2)
+        # the mutual check's reverse pass comes from the same distances
+        idx, dist, *col = _hamming_knn(d0_, d1_, 2, columns=mutual, block_elements=block_elements)
         nn, d1, d2 = idx[:, 0], dist[:, 0], dist[:, 1]
-        col_arg = None
-        if mutual:  # the reverse pass only for the columns that can still pass
-            cand = np.unique(nn[d1 < ratio * d2])
-            col_arg = np.full(len(d1_), -1, np.int64)
-            if len(cand):
-                col_arg[cand] = _hamming_knn(d1_[cand], d0_, 1)[0][:, 0]
+        col_arg = col[0] if mutual else None
     else:
         nn, d1, d2, col_arg = _ratio_float(d0_, d1_, mutual, block_elements)
     if len(nn) == 0:
