@@ -199,7 +199,7 @@ def match_mnn(
     Euclidean distance of unit vectors for float). Scores: the distances."""
     d0, d1 = _descriptors(f0), _descriptors(f1)
     if _is_binary(d0, d1) and len(d0) and len(d1):
-        # Hamming by popcount, the same pairs as the float path: a few ms for 2,000 x 2,000
+        # exact Hamming (ride_vo.hamming), the same pairs as the float path
         I, D, col_arg = _hamming_knn(d0, d1, 1, columns=True, block_elements=block_elements)
         row_arg, row_dist = I[:, 0], D[:, 0]
         i = np.flatnonzero(col_arg[row_arg] == np.arange(len(d0)))
