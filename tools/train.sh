@@ -28,10 +28,6 @@ iterations, repeated (warm restarts, --schedule-cycle 1050); the committed run's
 count from iteration 8,150, a new run's from where it starts. Options
 after CONFIG override it, e.g. --lr 1e-4 --lr-schedule constant for the paper's constant
 1e-4.
-
-Keypoint target (RECIPE; model/MODEL_CARD.md "Keypoint target"): --keypoint-target
-confidence, a correct round trip labelled by its dual-softmax probability; the committed
-run uses it from iteration 29,500 (--keypoint-target cycle is the paper's 0/1 label).
 TXT
 }
 case "${1:-}" in -h|--help|"") usage; exit 0 ;; esac
@@ -54,9 +50,7 @@ render() {  # name seed motion deform
 }
 # the CPU recipe's learning rate: warm restarts of a 1e-3 cosine cycle (see --help)
 # (the cycles count from where the schedule first started: a resumed run keeps its start)
-# and the keypoint target of the model card's A/B (confidence labels, not the paper's 0/1)
-RECIPE=(--lr 1e-3 --lr-schedule cosine --warmup 100 --lr-min 1e-5 --schedule-cycle 1050
-  --keypoint-target confidence)
+RECIPE=(--lr 1e-3 --lr-schedule cosine --warmup 100 --lr-min 1e-5 --schedule-cycle 1050)
 render roll_s11 11 roll breathing
 render gentle_s12 12 gentle none
 cmd=(.venv/bin/ride-vo train --config "$CONFIG"
