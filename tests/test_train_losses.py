@@ -56,6 +56,9 @@ def test_confidence_keypoint_labels_are_the_round_trips_dual_softmax_probability
     assert torch.allclose(conf, cycle * p, atol=1e-5)
     assert torch.all((conf >= 0) & (conf <= cycle)) and torch.all(conf[:3] > 0)
     assert torch.equal(losses.keypoint_labels(cycle, nll, "cycle"), cycle)
+    blend = losses.keypoint_labels(cycle, nll, "blend")
+    assert torch.allclose(blend, cycle * (1 + p) / 2, atol=1e-5)
+    assert torch.all(blend[cycle > 0] >= 0.5) and torch.all(blend[cycle == 0] == 0)
     with pytest.raises(ValueError, match="keypoint target"):
         losses.keypoint_labels(cycle, nll, "soft")
 

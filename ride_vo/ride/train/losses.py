@@ -26,7 +26,8 @@ of B relative to A at each correspondence (e2cnn: B's fields are A's rolled by +
   summed. That is SiLK's and the paper's target (``keypoint_target="cycle"``). With
   ``keypoint_target="confidence"`` the label of a correct round trip is the dual-softmax
   probability ``P(i_A, i_B)`` of the correspondence (detached) instead of 1, so the score
-  ranks pixels by how distinctive their correct match is, not only whether it is correct.
+  ranks pixels by how distinctive their correct match is, not only whether it is correct;
+  ``"blend"`` labels it (1 + P) / 2.
 """
 
 from __future__ import annotations
@@ -232,17 +233,21 @@ def cycle_labels(
     return ((nn_ab[ia] == ib) & (nn_ba[ib] == ia)).float()
 
 
-KEYPOINT_TARGETS = ("cycle", "confidence")
+KEYPOINT_TARGETS = ("cycle", "confidence", "blend")
 
 
 def keypoint_labels(cycle: torch.Tensor, nll: torch.Tensor, target: str = "cycle") -> torch.Tensor:
-    """[M] labels of the correspondences: ``cycle`` (0/1 round trips, SiLK) or
+    """[M] labels of the correspondences: ``cycle`` (0/1 round trips, SiLK),
     ``confidence`` (the round trip times ``P = exp(-nll)``, the dual-softmax probability of
-    the ground-truth pair, in [0, 1], no gradient)."""
+    the ground-truth pair, in [0, 1], no gradient) or ``blend`` (their mean: a correct
+    round trip is labelled (1 + P) / 2, so it stays above every failed one)."""
     if target == "cycle":
         return cycle
+    p = torch.exp(-nll.detach().float()).clamp(0.0, 1.0)
     if target == "confidence":
-        return cycle * torch.exp(-nll.detach().float()).clamp(0.0, 1.0)
+        return cycle * p
+    if target == "blend":
+        return cycle * (1.0 + p) / 2.0
     raise ValueError(f"keypoint target {target!r} is not one of {KEYPOINT_TARGETS}")
 
 
