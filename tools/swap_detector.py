@@ -11,7 +11,8 @@ at the given input size) and the other model's descriptor head describes them (i
 at those map pixels, argmax group alignment). Frames i and i + step of DIR (default the left
 images of ../shared/data/scared_d9_640) are matched by MNN and the matches scored by the
 inliers of a MAGSAC++ fundamental matrix at 1, 2 and 4 px: real motion, no ground truth
-needed. Prints one line per (keypoints, descriptors, step) and writes them to --json;
+needed (and the keypoints each image kept). Prints one line per (keypoints, descriptors,
+step) and writes them to --json;
 ``--no-cross`` keeps each model's own pairing (a learning curve over checkpoints).
 
 Both models must be trunk/head splits (``ride-vo export`` writes them) of networks with the
@@ -150,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
         for step in args.steps:
             per = [pair_scores(fs[i], fs[i + step]) for i in range(len(fs) - step)]
             row = {"keypoints": kp_name, "descriptors": desc_name, "step": step,
-                   "pairs": len(per)}  # fmt: skip
+                   "pairs": len(per), "keypoints_per_image": round(float(np.mean([len(f) for f in fs])), 1)}  # fmt: skip
             row.update({k: round(float(np.mean([p[k] for p in per])), 1) for k in per[0]})
             rows.append(row)
             print(json.dumps(row), flush=True)
