@@ -5,7 +5,7 @@ distances of a block of rows to every column are one integer GEMM (onnxruntime's
 ``MatMulInteger``, VNNI where the CPU has it), followed in the same graph by ``TopK`` along
 rows (the k nearest, ascending, the lower index first on ties) and, for a mutual check,
 ``ReduceMin``/``ArgMin`` along columns (the first row on ties). On 2,000 x 2,000 ORB
-descriptors (SCARED frames) that is about half the CPU of OpenCV's popcount brute force
+descriptors (SCARED frames) that is a third to a half less CPU than OpenCV's popcount brute force
 (``tools/bench_matching.py``).
 
 The two graphs ship as ``ride_vo/graphs/hamming_knn*.onnx`` (running needs onnxruntime
