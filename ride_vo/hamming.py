@@ -69,7 +69,16 @@ def _session(columns: bool) -> Any:
     if columns not in _SESSIONS:
         import onnxruntime as ort
 
-        data = resources.files("ride_vo").joinpath("graphs", GRAPH_FILES[columns]).read_bytes()
+        from ride_vo.errors import NotAvailableError
+
+        graph = resources.files("ride_vo").joinpath("graphs", GRAPH_FILES[columns])
+        try:
+            data = graph.read_bytes()
+        except OSError as exc:
+            raise NotAvailableError(
+                f"binary matching: the packaged graph ride_vo/graphs/{GRAPH_FILES[columns]} "
+                f"cannot be read ({exc}); reinstall ride-vo or run python tools/build_graphs.py"
+            ) from None
         so = ort.SessionOptions()
         so.intra_op_num_threads = 1
         so.inter_op_num_threads = 1

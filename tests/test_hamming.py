@@ -70,3 +70,13 @@ def test_shipped_graphs_are_what_build_graph_makes() -> None:
         assert shipped == hamming.build_graph(columns), (
             f"rebuild with tools/build_graphs.py ({name})"
         )
+
+
+def test_a_missing_packaged_graph_is_a_clear_error(monkeypatch, tmp_path) -> None:
+    from ride_vo.errors import NotAvailableError
+
+    monkeypatch.setattr(hamming, "_SESSIONS", {})
+    monkeypatch.setitem(hamming.GRAPH_FILES, False, "no_such_graph.onnx")
+    a = np.zeros((3, 32), np.uint8)
+    with pytest.raises(NotAvailableError, match="no_such_graph.onnx"):
+        hamming.knn(a, a, 1)
