@@ -52,12 +52,16 @@ print(json.dumps({"module": m.__file__, "cpu_ms": statistics.median(cpu),
 
 def run_tree(src: Path, args: argparse.Namespace) -> dict:
     env = dict(os.environ, PYTHONPATH=str(src))
-    cmd = [sys.executable, "-c", WORKER, str(args.images), str(args.first), str(args.pairs),
+    cmd = [sys.executable, "-c", WORKER, str(args.images.resolve()), str(args.first), str(args.pairs),
            str(args.features), str(args.reps)]  # fmt: skip
     out = subprocess.run(cmd, env=env, cwd="/", capture_output=True, text=True)
     if out.returncode != 0:
         sys.exit(f"bench_matching: the run under {src} failed:\n{out.stderr[-2000:]}")
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    module = Path(res.pop("module")).resolve()  # which tree ran; not kept (a local path)
+    if not module.is_relative_to(src.resolve()):
+        sys.exit(f"bench_matching: the run meant for {src} imported {module}")
+    return res
 
 
 def main() -> None:
