@@ -242,3 +242,56 @@ def test_onnx_threads_setting_reaches_the_extractor_session(tmp_path):
         Tracker(
             open_sequence(root), TrackerConfig(features="ride-t", onnx_threads=-1), tmp_path / "e"
         )
+
+
+def _rrd_rows(path):
+    """Every row of an .rrd per entity (timelines included, row ids and log times out),
+    without the per-stage timings, which differ from run to run."""
+    import rerun.chunk as rc
+
+    out: dict[str, list[str]] = {}
+    for chunk in rc.RrdReader(str(path)).stream().to_chunks():
+        e = str(chunk.entity_path)
+        if e.startswith("/plots/time_ms") or e == "/__properties":
+            continue
+        b = chunk.to_record_batch()
+        keep = [
+            n for n in b.schema.names if n not in ("rerun.controls.RowId", "log_time", "log_tick")
+        ]
+        for row in b.select(keep).to_pylist():
+            out.setdefault(e, []).append(json.dumps(row, sort_keys=True, default=str))
+    return {k: sorted(v) for k, v in out.items()}
+
+
+def test_background_recording_holds_the_same_rows(scene, tmp_path):
+    cfg = TrackerConfig(features="orb", max_keypoints=800, record=True)
+    res = {}
+    for bg in (False, True):
+        res[bg] = track(
+            open_sequence(scene), replace(cfg, record_background=bg), tmp_path / str(bg)
+        )
+        assert res[bg].summary["recording_error"] is None
+    a, b = (_rrd_rows(tmp_path / str(bg) / outputs.RECORDING) for bg in (False, True))
+    assert "/world/camera/image/matches" in a and len(a["/world/camera"]) >= 7
+    assert a == b
+    for name in (outputs.TRAJECTORY, outputs.KEYFRAMES, outputs.POINTS):
+        assert (tmp_path / "True" / name).read_bytes() == (tmp_path / "False" / name).read_bytes()
+    # the worker's time is still the run's: the stages sum to the wall time
+    s = res[True].summary
+    assert sum(s["ms_per_frame"].values()) == pytest.approx(s["wall_ms_per_frame"], rel=1e-9)
+
+
+def test_a_failing_recorder_stops_the_recording_not_the_run(scene, tmp_path, monkeypatch, caplog):
+    from ride_vo.recording import Recorder
+
+    def broken(self, *a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(Recorder, "log_features", broken)
+    res = track(open_sequence(scene), TrackerConfig(features="orb", record=True), tmp_path / "o")
+    s = res.summary
+    assert s["recording_error"] == "OSError: disk full"
+    assert s["status"] == "finished" and s["frames_posed"] >= 7
+    assert "recording stopped" in caplog.text
+    assert (tmp_path / "o" / outputs.TRAJECTORY).read_text().count("\n") >= 7
+    assert json.loads((tmp_path / "o" / outputs.SUMMARY).read_text())["recording_error"]

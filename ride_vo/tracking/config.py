@@ -102,6 +102,9 @@ class TrackerConfig:
     # outputs
     record: bool = True
     record_every: int = 1  # log images every N frames
+    # log the recording on a worker thread while the next frame is tracked (the same rows
+    # in run.rrd either way)
+    record_background: bool = True
     write_every: int = 5  # rewrite trajectory/summary every N frames
 
     @classmethod

@@ -7,6 +7,9 @@ map points, the summary) and never changes the tracker's state.
 
 from __future__ import annotations
 
+import logging
+import queue
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -15,6 +18,8 @@ import numpy as np
 
 from ride_vo import outputs
 from ride_vo.tracking.state import FrameRecord
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -51,36 +56,94 @@ class TrackerView(Protocol):
 
 
 class RecordingObserver:
-    """Logs each frame to a :class:`ride_vo.recording.Recorder` (``run.rrd``)."""
+    """Logs each frame to a :class:`ride_vo.recording.Recorder` (``run.rrd``).
 
-    def __init__(self, recorder: Any, record_every: int, refine: bool) -> None:
+    Each frame becomes a list of recorder calls whose arguments are snapshots (no live
+    tracker state). With ``background`` they run on one worker thread, in order, while the
+    tracker goes on with the next frame: the recording holds the same rows either way. At
+    most ``QUEUE_FRAMES`` frames wait (the tracker then waits, so memory stays bounded and
+    the wait counts as the frame's ``record`` time). A recorder error stops the recording
+    with a warning (``failed`` says why) and never the run."""
+
+    QUEUE_FRAMES = 4
+
+    def __init__(
+        self, recorder: Any, record_every: int, refine: bool, background: bool = False
+    ) -> None:
         self.rec, self.every, self.refine = recorder, max(1, int(record_every)), refine
+        self.failed: str | None = None
+        self._jobs: queue.Queue | None = None
+        self._worker: threading.Thread | None = None
+        if background and getattr(recorder, "enabled", False):
+            self._jobs = queue.Queue(maxsize=self.QUEUE_FRAMES)
+            self._worker = threading.Thread(target=self._work, name="ride-vo-recorder", daemon=True)
+            self._worker.start()
+
+    def calls(self, view: TrackerView, ev: FrameEvent) -> list[tuple[str, tuple]]:
+        """The recorder calls for frame ``ev``: (method name, arguments), in order."""
+        r = ev.record
+        out: list[tuple[str, tuple]] = [("set_frame", (r.index,))]
+        if ev.ground_truth is not None:
+            out.append(("log_ground_truth", (ev.ground_truth,)))
+        out += [("log_event", (m,)) for m in ev.messages]
+        if r.status == "skipped":
+            return out
+        if ev.image is not None and r.index % self.every == 0:
+            out.append(("log_image", (ev.image,)))
+        if ev.keypoints is None:  # a failed image check: the image only
+            return out
+        if ev.match_kf_points is not None and len(ev.match_kf_points):
+            out.append(
+                (
+                    "log_features",
+                    (ev.keypoints, ev.match_kf_points, ev.match_points, ev.inlier_mask),
+                )
+            )
+        else:
+            out.append(("log_features", (ev.keypoints,)))
+        T_wc = None if ev.T_wc is None else np.array(ev.T_wc, copy=True)
+        out.append(("log_pose", (T_wc, ev.is_keyframe)))
+        if ev.is_keyframe:
+            out.append(("log_map", view.map_points(30000)))
+            if ev.refined and self.refine:
+                out.append(("replace_trajectory", (view.positions(),)))
+        out.append(("log_scalars", (r.inliers, r.matches, dict(r.times_ms))))
+        return out
+
+    def _apply(self, calls: list[tuple[str, tuple]]) -> None:
+        for name, args in calls:
+            getattr(self.rec, name)(*args)
+
+    def _work(self) -> None:
+        assert self._jobs is not None
+        while True:
+            calls = self._jobs.get()
+            if calls is None:
+                return
+            if self.failed:
+                continue
+            try:
+                self._apply(calls)
+            except Exception as e:  # the recording is an output: it must not stop the run
+                self.failed = f"{type(e).__name__}: {e}"
+                log.warning("recording stopped at frame %s: %s", calls[0][1][0], self.failed)
 
     def on_frame(self, view: TrackerView, ev: FrameEvent) -> None:
-        r, rec = ev.record, self.rec
-        rec.set_frame(r.index)
-        if ev.ground_truth is not None:
-            rec.log_ground_truth(ev.ground_truth)
-        for m in ev.messages:
-            rec.log_event(m)
-        if r.status == "skipped":
-            return
-        if ev.image is not None and r.index % self.every == 0:
-            rec.log_image(ev.image)
-        if ev.keypoints is None:  # a failed image check: the image only
-            return
-        if ev.match_kf_points is not None and len(ev.match_kf_points):
-            rec.log_features(ev.keypoints, ev.match_kf_points, ev.match_points, ev.inlier_mask)
+        calls = self.calls(view, ev)
+        if self._jobs is None:
+            self._apply(calls)
         else:
-            rec.log_features(ev.keypoints)
-        rec.log_pose(ev.T_wc, ev.is_keyframe)
-        if ev.is_keyframe:
-            rec.log_map(*view.map_points(30000))
-            if ev.refined and self.refine:
-                rec.replace_trajectory(view.positions())
-        rec.log_scalars(r.inliers, r.matches, r.times_ms)
+            self._jobs.put(calls)
+
+    def flush(self) -> None:
+        """Wait until every frame handed over so far is logged (a no-op when synchronous)."""
+        if self._worker is not None and self._jobs is not None:
+            self._jobs.put(None)
+            self._worker.join()
+            self._worker, self._jobs = None, None
 
     def on_finish(self, view: TrackerView) -> None:
+        self.flush()
         self.rec.close()
 
 

@@ -166,6 +166,7 @@ def build_summary(t: Any, final: bool) -> dict[str, Any]:
             "mean_error_after_px": float(np.mean([b["after_px"] for b in ba])) if ba else None,
         },
         "map_points": len(mp.landmarks),
+        "recording_error": t.recording_error,
         **timing,
         "pipelined": t.pipeline_depth > 0,
         "elapsed_s": loop_s,

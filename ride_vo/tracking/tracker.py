@@ -45,7 +45,14 @@ from ride_vo.tracking.keyframes import need_keyframe
 from ride_vo.tracking.mapping import Map
 from ride_vo.tracking.observers import FrameEvent, OutputWriter, RecordingObserver
 from ride_vo.tracking.report import build_summary
-from ride_vo.tracking.state import FrameInput, FrameRecord, Keyframe, Tracked, TrackResult
+from ride_vo.tracking.state import (
+    FrameInput,
+    FrameRecord,
+    Keyframe,
+    Tracked,
+    TrackResult,
+    add_ms,
+)
 
 log = logging.getLogger(__name__)
 
@@ -118,7 +125,12 @@ class Tracker:
             app_id="ride-vo",
         )
         self.observers: list[tuple[str, Any]] = [
-            ("record", RecordingObserver(self.rec, cfg.record_every, cfg.refine)),
+            (
+                "record",
+                RecordingObserver(
+                    self.rec, cfg.record_every, cfg.refine, background=cfg.record_background
+                ),
+            ),
             ("write", OutputWriter(self.out, sequence.name, cfg.write_every)),
         ]
         # import the stages' libraries now, so their import time counts as setup rather
@@ -183,6 +195,11 @@ class Tracker:
         P = np.array([self.S[:3, :3] @ lms[j] for j in ids]).reshape(-1, 3)
         C = np.array([col[j] for j in ids]).reshape(-1, 3)
         return P, C
+
+    @property
+    def recording_error(self) -> str | None:
+        """Why run.rrd stopped early (a recorder error; the run went on), else None."""
+        return self.observers[0][1].failed
 
     def loop_seconds(self) -> float:
         if self._loop_s is not None:
@@ -376,6 +393,14 @@ class Tracker:
             self.status = "interrupted"
             raise
         finally:
+            # the recorder's worker finishes the frames handed to it: that wait is part of
+            # the run (the last frame's record time), so frames/s stays honest
+            t0 = time.perf_counter()
+            try:
+                self.observers[0][1].flush()
+            finally:
+                if self.frames:
+                    add_ms(self.frames[-1].times_ms, "record", t0, time.perf_counter())
             self._loop_s = time.perf_counter() - self._t_loop
             bar.close()
             self._feed = None
