@@ -282,16 +282,21 @@ def test_background_recording_holds_the_same_rows(scene, tmp_path):
 
 
 def test_a_failing_recorder_stops_the_recording_not_the_run(scene, tmp_path, monkeypatch, caplog):
+    from ride_vo.commands.run import report
     from ride_vo.recording import Recorder
 
     def broken(self, *a, **k):
         raise OSError("disk full")
 
     monkeypatch.setattr(Recorder, "log_features", broken)
-    res = track(open_sequence(scene), TrackerConfig(features="orb", record=True), tmp_path / "o")
-    s = res.summary
-    assert s["recording_error"] == "OSError: disk full"
-    assert s["status"] == "finished" and s["frames_posed"] >= 7
-    assert "recording stopped" in caplog.text
-    assert (tmp_path / "o" / outputs.TRAJECTORY).read_text().count("\n") >= 7
-    assert json.loads((tmp_path / "o" / outputs.SUMMARY).read_text())["recording_error"]
+    for bg in (False, True):
+        cfg = TrackerConfig(features="orb", record=True, record_background=bg)
+        out = tmp_path / str(bg)
+        s = track(open_sequence(scene), cfg, out).summary
+        assert s["recording_error"] == "OSError: disk full"
+        assert s["status"] == "finished" and s["frames_posed"] >= 7
+        assert (out / outputs.TRAJECTORY).read_text().count("\n") >= 7
+        assert json.loads((out / outputs.SUMMARY).read_text())["recording_error"]
+        assert (out / outputs.RECORDING).stat().st_size > 0  # what was logged is kept
+        assert "recording     stopped early (OSError: disk full)" in report(s, out)
+    assert caplog.text.count("recording stopped") == 2

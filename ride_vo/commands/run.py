@@ -132,6 +132,10 @@ def report(summary: dict, out: Path) -> str:
     ]
     for lf in (summary["lost_frames"] + summary["skipped_frames"])[:5]:
         lines.append(f"  frame {lf['frame']:>5}   {lf['reason']}")
+    if summary.get("recording_error"):
+        lines.append(
+            f"  recording     stopped early ({summary['recording_error']}); the rest is complete"
+        )
     acc = summary.get("accuracy")
     if acc and "error" not in acc:
         lines.append(

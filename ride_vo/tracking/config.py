@@ -103,8 +103,10 @@ class TrackerConfig:
     record: bool = True
     record_every: int = 1  # log images every N frames
     # log the recording on a worker thread while the next frame is tracked (the same rows
-    # in run.rrd either way)
-    record_background: bool = True
+    # in run.rrd either way); off by default: on a 2-core machine, where intake already
+    # runs on the second core, it moved the record stage off the tracking thread but did
+    # not raise the frame rate (docs/benchmarks/tracker.md, "Recording")
+    record_background: bool = False
     write_every: int = 5  # rewrite trajectory/summary every N frames
 
     @classmethod

@@ -62,8 +62,8 @@ class RecordingObserver:
     tracker state). With ``background`` they run on one worker thread, in order, while the
     tracker goes on with the next frame: the recording holds the same rows either way. At
     most ``QUEUE_FRAMES`` frames wait (the tracker then waits, so memory stays bounded and
-    the wait counts as the frame's ``record`` time). A recorder error stops the recording
-    with a warning (``failed`` says why) and never the run."""
+    the wait counts as the frame's ``record`` time). A recorder error, in either mode, stops
+    the recording with a warning (``failed`` says why) and never the run."""
 
     QUEUE_FRAMES = 4
 
@@ -114,24 +114,27 @@ class RecordingObserver:
         for name, args in calls:
             getattr(self.rec, name)(*args)
 
+    def _apply_safely(self, calls: list[tuple[str, tuple]]) -> None:
+        if self.failed:
+            return
+        try:
+            self._apply(calls)
+        except Exception as e:  # the recording is an output: it must not stop the run
+            self.failed = f"{type(e).__name__}: {e}"
+            log.warning("recording stopped at frame %s: %s", calls[0][1][0], self.failed)
+
     def _work(self) -> None:
         assert self._jobs is not None
         while True:
             calls = self._jobs.get()
             if calls is None:
                 return
-            if self.failed:
-                continue
-            try:
-                self._apply(calls)
-            except Exception as e:  # the recording is an output: it must not stop the run
-                self.failed = f"{type(e).__name__}: {e}"
-                log.warning("recording stopped at frame %s: %s", calls[0][1][0], self.failed)
+            self._apply_safely(calls)
 
     def on_frame(self, view: TrackerView, ev: FrameEvent) -> None:
         calls = self.calls(view, ev)
         if self._jobs is None:
-            self._apply(calls)
+            self._apply_safely(calls)
         else:
             self._jobs.put(calls)
 
