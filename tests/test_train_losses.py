@@ -63,6 +63,29 @@ def test_confidence_keypoint_labels_are_the_round_trips_dual_softmax_probability
         losses.keypoint_labels(cycle, nll, "soft")
 
 
+def test_peaks_labels_keep_the_confidence_only_at_its_local_maxima():
+    H, W = 6, 8
+    conf_map = torch.zeros(H, W)
+    conf_map[1, 1], conf_map[1, 2], conf_map[2, 1] = 0.9, 0.5, 0.4  # one peak and neighbours
+    conf_map[4, 6] = 0.3  # a lone weak peak, farther than the radius
+    conf_map[4, 3] = 0.6  # a peak 2 px from the weak one's window edge
+    ia = torch.arange(H * W)
+    vals = conf_map.flatten()
+    peaks = losses.local_peaks(vals, ia, (H, W), radius=2)
+    assert set(torch.nonzero(peaks).flatten().tolist()) == {1 * W + 1, 4 * W + 3, 4 * W + 6}
+    # pixels without a correspondence never win or block: only ia's values count
+    sub = torch.tensor([1 * W + 2, 2 * W + 1])
+    assert losses.local_peaks(vals[sub], sub, (H, W), radius=2).tolist() == [True, False]
+    # through keypoint_labels: the confidence label at the peaks, 0 elsewhere
+    cycle = (vals > 0).float()
+    nll = -torch.log(vals.clamp_min(1e-6))
+    lab = losses.keypoint_labels(cycle, nll, "peaks", ia, (H, W))
+    conf = losses.keypoint_labels(cycle, nll, "confidence")
+    assert torch.allclose(lab[peaks], conf[peaks]) and torch.all(lab[~peaks] == 0)
+    with pytest.raises(ValueError, match="map shape"):
+        losses.keypoint_labels(cycle, nll, "peaks")
+
+
 def test_pair_losses_keypoint_target_changes_only_the_keypoint_term():
     g = torch.Generator().manual_seed(2)
     raw_a = torch.randn(4, 8, 30, generator=g)
@@ -72,10 +95,15 @@ def test_pair_losses_keypoint_target_changes_only_the_keypoint_term():
     rot = torch.zeros(20, dtype=torch.long)
     t_cycle = losses.pair_losses(la, lb, raw_a, raw_b, ia, ib, rot)
     t_conf = losses.pair_losses(la, lb, raw_a, raw_b, ia, ib, rot, keypoint_target="confidence")
+    t_peaks = losses.pair_losses(
+        la, lb, raw_a, raw_b, ia, ib, rot, keypoint_target="peaks", map_shape=(5, 6)
+    )
     for k in ("orientation", "description", "positives"):
         assert torch.allclose(t_cycle[k], t_conf[k])
+        assert torch.allclose(t_cycle[k], t_peaks[k])
     assert t_cycle["positives"] > 0
     assert not torch.allclose(t_cycle["keypoint"], t_conf["keypoint"])
+    assert not torch.allclose(t_conf["keypoint"], t_peaks["keypoint"])
 
 
 def test_rot90_has_target_shift_2():

@@ -27,7 +27,10 @@ of B relative to A at each correspondence (e2cnn: B's fields are A's rolled by +
   ``keypoint_target="confidence"`` the label of a correct round trip is the dual-softmax
   probability ``P(i_A, i_B)`` of the correspondence (detached) instead of 1, so the score
   ranks pixels by how distinctive their correct match is, not only whether it is correct;
-  ``"blend"`` labels it (1 + P) / 2.
+  ``"blend"`` labels it (1 + P) / 2; ``"peaks"`` keeps the confidence label only where it is
+  the largest within the tracker's NMS window on A's map (the other pixels get 0), so the
+  score map is asked for separate local maxima at the most distinctive pixels instead of a
+  smooth confidence surface.
 """
 
 from __future__ import annotations
@@ -233,14 +236,36 @@ def cycle_labels(
     return ((nn_ab[ia] == ib) & (nn_ba[ib] == ia)).float()
 
 
-KEYPOINT_TARGETS = ("cycle", "confidence", "blend")
+KEYPOINT_TARGETS = ("cycle", "confidence", "blend", "peaks")
+PEAK_RADIUS = 2  # the tracker's NMS radius (network-input px)
 
 
-def keypoint_labels(cycle: torch.Tensor, nll: torch.Tensor, target: str = "cycle") -> torch.Tensor:
+def local_peaks(
+    values: torch.Tensor, idx: torch.Tensor, shape: tuple[int, int], radius: int = PEAK_RADIUS
+) -> torch.Tensor:
+    """[M] bool: ``values`` (placed at flat pixels ``idx`` of an ``shape`` = (H, W) map; the
+    other pixels count as -1) is positive and the largest within ``radius`` (a square
+    window, as max-pool NMS)."""
+    H, W = shape
+    grid = values.new_full((H * W,), -1.0)
+    grid[idx] = values
+    pooled = F.max_pool2d(grid.view(1, 1, H, W), 2 * radius + 1, stride=1, padding=radius)
+    return (values > 0) & (values >= pooled.flatten()[idx])
+
+
+def keypoint_labels(
+    cycle: torch.Tensor,
+    nll: torch.Tensor,
+    target: str = "cycle",
+    ia: torch.Tensor | None = None,
+    shape: tuple[int, int] | None = None,
+) -> torch.Tensor:
     """[M] labels of the correspondences: ``cycle`` (0/1 round trips, SiLK),
     ``confidence`` (the round trip times ``P = exp(-nll)``, the dual-softmax probability of
-    the ground-truth pair, in [0, 1], no gradient) or ``blend`` (their mean: a correct
-    round trip is labelled (1 + P) / 2, so it stays above every failed one)."""
+    the ground-truth pair, in [0, 1], no gradient), ``blend`` (their mean: a correct
+    round trip is labelled (1 + P) / 2, so it stays above every failed one) or ``peaks``
+    (the confidence label where it is a local maximum on A's map, see :func:`local_peaks`;
+    needs A's pixel indices ``ia`` and the map ``shape``)."""
     if target == "cycle":
         return cycle
     p = torch.exp(-nll.detach().float()).clamp(0.0, 1.0)
@@ -248,6 +273,11 @@ def keypoint_labels(cycle: torch.Tensor, nll: torch.Tensor, target: str = "cycle
         return cycle * p
     if target == "blend":
         return cycle * (1.0 + p) / 2.0
+    if target == "peaks":
+        if ia is None or shape is None:
+            raise ValueError("keypoint target 'peaks' needs the pixel indices and the map shape")
+        conf = cycle * p
+        return conf * local_peaks(conf, ia, shape).float()
     raise ValueError(f"keypoint target {target!r} is not one of {KEYPOINT_TARGETS}")
 
 
@@ -279,6 +309,7 @@ def pair_losses(
     rot_frac: torch.Tensor | None = None,
     orientation_target: str = "discrete",
     keypoint_target: str = "cycle",
+    map_shape: tuple[int, int] | None = None,
 ) -> dict[str, torch.Tensor]:
     """All three losses for one pair.
 
@@ -287,7 +318,8 @@ def pair_losses(
     inference); B at each correspondence by A's orientation there plus the ground-truth
     shift, elsewhere by its own estimate. For G = 1 (SiLK) nothing is rolled and L_O = 0.
     ``orientation_target``: "discrete" (the paper) or "continuous" (needs ``rot_frac``).
-    ``keypoint_target``: "cycle" (the paper) or "confidence" (see ``keypoint_labels``).
+    ``keypoint_target``: "cycle" (the paper), "confidence", "blend" or "peaks" (see
+    ``keypoint_labels``; "peaks" needs ``map_shape``, A's map (H, W)).
     Returns {"orientation", "description", "keypoint", "positives" (fraction of correct
     round trips, whichever target)}.
     """
@@ -300,7 +332,7 @@ def pair_losses(
     db = aligned_descriptors(raw_b, ob)
     l_d, nn_ab, nn_ba, nll = description_loss(da, db, ia, ib, inv_temp, block, per_pair=True)
     cycle = cycle_labels(ia, ib, nn_ab, nn_ba)
-    labels = keypoint_labels(cycle, nll, keypoint_target)
+    labels = keypoint_labels(cycle, nll, keypoint_target, ia, map_shape)
     l_k = keypoint_loss(logits_a, logits_b, ia, ib, labels)
     if G > 1:
         l_o = orientation_loss(raw_a[0], raw_b[0], ia, ib, rot, rot_frac, orientation_target)

@@ -74,7 +74,7 @@ class TrainConfig:
     seed: int = 0
     rotation_deg: float = 22.5
     orientation_target: str = "discrete"  # "discrete" (the paper) or "continuous"
-    keypoint_target: str = "cycle"  # "cycle" (the paper, SiLK), "confidence" or "blend"
+    keypoint_target: str = "cycle"  # "cycle" (the paper, SiLK), "confidence", "blend", "peaks"
     val_every: int = 500
     val_pairs: int = 8
     val_topk: int = 500
@@ -337,7 +337,7 @@ def batch_losses(model, batch: Batch, tc: TrainConfig, autocast) -> dict[str, to
         ):
             t = losses.pair_losses(
                 la, lb, ra, rb, ia, ib, rot, tc.inv_temp, tc.block, frac,
-                tc.orientation_target, tc.keypoint_target,
+                tc.orientation_target, tc.keypoint_target, tuple(logits.shape[-2:]),
             )  # fmt: skip
             for k, v in t.items():
                 terms.setdefault(k, []).append(v)
