@@ -140,7 +140,8 @@ class RecordingObserver:
 
     def flush(self) -> None:
         """Wait until every frame handed over so far is logged (a no-op when synchronous)."""
-        if self._worker is not None and self._jobs is not None:
+        if self._worker is not None:
+            assert self._jobs is not None
             self._jobs.put(None)
             self._worker.join()
             self._worker, self._jobs = None, None

@@ -269,14 +269,14 @@ def keypoint_labels(
     if target == "cycle":
         return cycle
     p = torch.exp(-nll.detach().float()).clamp(0.0, 1.0)
+    conf = cycle * p
     if target == "confidence":
-        return cycle * p
+        return conf
     if target == "blend":
         return cycle * (1.0 + p) / 2.0
     if target == "peaks":
         if ia is None or shape is None:
             raise ValueError("keypoint target 'peaks' needs the pixel indices and the map shape")
-        conf = cycle * p
         return conf * local_peaks(conf, ia, shape).float()
     raise ValueError(f"keypoint target {target!r} is not one of {KEYPOINT_TARGETS}")
 
