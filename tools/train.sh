@@ -25,9 +25,10 @@ sources, one dataset) and two synthetic renders, made here if absent in checkpoi
 Learning rate (the CPU recipe, RECIPE below; model/MODEL_CARD.md "Learning-rate schedule"):
 Adam at a peak of 1e-3, 100 warm-up iterations, cosine decay to 1e-5 over 1,050
 iterations, repeated (warm restarts, --schedule-cycle 1050); the committed run's cycles
-count from iteration 8,150, a new run's from where it starts. Options
-after CONFIG override it, e.g. --lr 1e-4 --lr-schedule constant for the paper's constant
-1e-4.
+count from iteration 8,150, a new run's from where it starts. Keypoint labels: --keypoint-target
+peaks (the confidence label at the local maxima of the score map; model/MODEL_CARD.md
+"Keypoint target"). Options after CONFIG override the recipe, e.g. --lr 1e-4 --lr-schedule
+constant --keypoint-target cycle for the paper's constant 1e-4 and its labels.
 TXT
 }
 case "${1:-}" in -h|--help|"") usage; exit 0 ;; esac
@@ -50,7 +51,9 @@ render() {  # name seed motion deform
 }
 # the CPU recipe's learning rate: warm restarts of a 1e-3 cosine cycle (see --help)
 # (the cycles count from where the schedule first started: a resumed run keeps its start)
-RECIPE=(--lr 1e-3 --lr-schedule cosine --warmup 100 --lr-min 1e-5 --schedule-cycle 1050)
+# and L_K's peaks labels (model/MODEL_CARD.md "Keypoint target": the best detector of the A/B)
+RECIPE=(--lr 1e-3 --lr-schedule cosine --warmup 100 --lr-min 1e-5 --schedule-cycle 1050
+  --keypoint-target peaks)
 render roll_s11 11 roll breathing
 render gentle_s12 12 gentle none
 cmd=(.venv/bin/ride-vo train --config "$CONFIG"
