@@ -13,6 +13,7 @@ from ride_vo.datasets import open_sequence
 from ride_vo.datasets.base import StereoCalibration
 from ride_vo.datasets.calibration import write_calibration_yaml
 from ride_vo.datasets.conventions import write_tum
+from ride_vo.datasets.images import PendingImage, header_size
 from ride_vo.datasets.stereo_folder import StereoFolderSequence
 from ride_vo.errors import InputError
 
@@ -216,6 +217,116 @@ def test_path_matching_no_format(tmp_path):
         open_sequence(tmp_path)
 
 
+# ---- the right image read without decoding (the tracker's intake) --------------------------
+
+
+def _corrupt_idat(path: Path) -> None:
+    """Break a PNG's pixel data, keeping its header (IHDR) and IEND: only a decode tells."""
+    data = bytearray(path.read_bytes())
+    m = len(data) // 2
+    data[m : m + 40] = b"\x00" * 40
+    path.write_bytes(bytes(data))
+
+
+def _with_exif(jpeg: bytes) -> bytes:
+    """The JPEG with an (empty) APP1 Exif segment after SOI."""
+    body = b"Exif\x00\x00" + b"\x00" * 8
+    return jpeg[:2] + b"\xff\xe1" + (len(body) + 2).to_bytes(2, "big") + body + jpeg[2:]
+
+
+def test_header_size_reads_jpeg_and_png_headers_only():
+    img = np.random.default_rng(1).integers(0, 255, (H, W, 3), dtype=np.uint8)
+    jpg = cv2.imencode(".jpg", img)[1].tobytes()
+    progressive = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])[1].tobytes()
+    png = cv2.imencode(".png", img)[1].tobytes()
+    for data in (jpg, progressive, png):
+        assert header_size(data) == (W, H)
+        assert header_size(data[:700]) == (W, H)  # the header alone is enough
+    gray = cv2.imencode(".png", img[..., 0])[1].tobytes()
+    assert header_size(gray) == (W, H)
+    # other formats, garbage, a cut header, a JPEG with EXIF (may rotate): not known
+    for data in (cv2.imencode(".bmp", img)[1].tobytes(), b"garbage", b"", jpg[:10], png[:20]):
+        assert header_size(data) is None
+    assert header_size(_with_exif(jpg)) is None
+    assert cv2.imdecode(np.frombuffer(_with_exif(jpg), np.uint8), cv2.IMREAD_COLOR).shape == (
+        H,
+        W,
+        3,
+    )
+
+
+@pytest.mark.parametrize("ext", [".png", ".jpg"])
+def test_deferred_right_image_decodes_to_the_same_frame(tmp_path, ext):
+    make_folder(tmp_path, n=3, ext=ext)
+    seq = open_sequence(tmp_path)
+    for k in range(3):
+        eager, lazy = seq[k], seq.load(k, defer_right=True)
+        assert lazy.ok and lazy.right is None and lazy.right_pending is not None
+        right, why = lazy.right_pending.decode()
+        assert why is None
+        np.testing.assert_array_equal(right, eager.right)
+        np.testing.assert_array_equal(lazy.left, eager.left)
+        assert right.dtype == eager.right.dtype
+        assert (lazy.index, lazy.timestamp, lazy.meta) == (eager.index, eager.timestamp, eager.meta)
+    assert seq.load(1).right is not None  # without defer_right: seq[i]
+    with pytest.raises(IndexError):
+        seq.load(3, defer_right=True)
+
+
+def test_deferred_right_keeps_the_up_front_checks_and_their_messages(tmp_path):
+    make_folder(tmp_path, n=6)
+    right = tmp_path / "right"
+    (right / "frame_1.png").write_bytes(b"")  # empty
+    data = (right / "frame_2.png").read_bytes()
+    (right / "frame_2.png").write_bytes(data[: len(data) // 2])  # truncated
+    cv2.imwrite(str(right / "frame_3.png"), np.full((10, 12), 128, np.uint8))  # wrong size
+    (right / "frame_4.png").write_text("not an image\n")  # no header: decoded now
+    expected = {
+        1: "empty file",
+        2: "truncated image file",
+        3: "image is 12x10, calibration 64x48",
+        4: "not a decodable image",
+        5: "cannot read (No such file or directory)",
+    }
+    eager = open_sequence(tmp_path)
+    lazy = open_sequence(tmp_path)
+    (right / "frame_5.png").unlink()  # gone since the folder was listed
+    for k, what in expected.items():
+        a, b = eager[k], lazy.load(k, defer_right=True)
+        assert not b.ok and b.left is None and b.right_pending is None
+        assert b.meta["error"] == a.meta["error"], k  # today's message, word for word
+        assert f"frame_{k}.png" in b.meta["error"] and what in b.meta["error"]
+    assert lazy.skipped == eager.skipped
+    assert lazy.load(0, defer_right=True).ok
+
+
+def test_a_right_image_that_only_a_decode_finds_bad_says_why(tmp_path):
+    make_folder(tmp_path, n=2)
+    f = tmp_path / "right" / "frame_1.png"
+    _corrupt_idat(f)
+    seq = open_sequence(tmp_path)
+    eager = seq[1]
+    assert not eager.ok and "not a decodable image" in eager.meta["error"]
+    lazy = seq.load(1, defer_right=True)  # its header is fine: the decode is deferred
+    assert lazy.ok and lazy.right_pending is not None
+    img, why = lazy.right_pending.decode()
+    assert img is None and why == eager.meta["error"] == f"{f}: not a decodable image"
+    # a decoded size other than the header's is reported as an eager read reports it
+    ok = seq.load(0, defer_right=True).right_pending
+    img, why = PendingImage(ok.path, ok.data, (W + 1, H)).decode()
+    assert img is None and why == f"{ok.path}: image is {W}x{H}, calibration {W + 1}x{H}"
+
+
+def test_a_right_jpeg_with_exif_is_decoded_up_front(tmp_path):
+    make_folder(tmp_path, n=2, ext=".jpg")
+    f = tmp_path / "right" / "frame_1.jpg"
+    f.write_bytes(_with_exif(f.read_bytes()))
+    seq = open_sequence(tmp_path)
+    lazy = seq.load(1, defer_right=True)
+    assert lazy.ok and lazy.right_pending is None
+    np.testing.assert_array_equal(lazy.right, seq[1].right)
+
+
 # ---- real data ---------------------------------------------------------------------------
 
 
@@ -242,6 +353,10 @@ def test_scared_d9_loads_and_rectifies(scared_d9: Path):
     assert np.median(dx) > 0  # left sees points further right: positive disparity
     # the folder states 5 fps (EXTRACTION_INFO.txt): frame_0000n.jpg at (n - 1) * 0.2 s
     assert seq[1].timestamp == pytest.approx(0.2) and seq[190].timestamp == pytest.approx(38.0)
+    # its right JPEGs are deferred by their header and decode to the same image
+    lazy = seq.load(50, defer_right=True)
+    assert lazy.right is None and lazy.right_pending is not None
+    np.testing.assert_array_equal(lazy.right_pending.decode()[0], f.right)
 
 
 @pytest.mark.shared_data

@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -55,6 +55,11 @@ class Frame:
     still returned by ``seq[i]`` with ``left = None`` (and ``right = None``) and the reason
     in ``meta["error"]``; ``frame.ok`` is False. The reader records it in ``seq.skipped``
     and logs a warning; iterating over a sequence skips such frames.
+
+    From ``seq.load(i, defer_right=True)`` the right image may be undecoded: ``right`` is
+    None and ``right_pending`` (a :class:`~ride_vo.datasets.images.PendingImage`, its file
+    already checked up to the header) decodes it: ``right_pending.decode()`` ->
+    ``(image, None)`` or ``(None, reason)``.
     """
 
     index: int
@@ -64,6 +69,7 @@ class Frame:
     depth_mm: np.ndarray | None = None  # HxW float32, left camera z-depth, NaN/0 = unknown
     T_wc: np.ndarray | None = None  # 4x4 ground-truth pose, mm
     meta: dict = field(default_factory=dict)
+    right_pending: Any = None  # PendingImage: the right image, checked but not decoded yet
 
     @property
     def ok(self) -> bool:
@@ -106,6 +112,20 @@ class Sequence:
     def __getitem__(self, i: int) -> Frame:
         if not 0 <= i < len(self):
             raise IndexError(i)
+        return self._load(i)
+
+    def load(self, i: int, *, defer_right: bool = False) -> Frame:
+        """``seq[i]``; with ``defer_right`` the reader may leave the right image undecoded
+        (``Frame.right_pending``), for a consumer that needs it only sometimes. Readers
+        that cannot defer (the default) decode it as ``seq[i]`` does."""
+        if not defer_right:
+            return self[i]
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        return self._load_deferred(i)
+
+    def _load_deferred(self, i: int) -> Frame:
+        """``_load(i)`` with the right image left undecoded where the format allows it."""
         return self._load(i)
 
     def __iter__(self) -> Iterator[Frame]:

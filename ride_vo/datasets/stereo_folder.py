@@ -36,6 +36,9 @@ truncated image, or one whose size differs from the calibration, gives a Frame w
 ``left = right = None`` and ``meta["error"]`` (see :class:`~ride_vo.datasets.base.Frame`);
 it is recorded in ``seq.skipped`` and warned about, not fatal. Unequal left/right counts,
 no readable image at all, or no/invalid calibration are ``InputError``.
+``seq.load(i, defer_right=True)`` (the tracker's intake) checks the right image without
+decoding it (readable, not empty, not truncated, JPEG/PNG header size) and leaves the
+decode, with the decode and size checks, to ``Frame.right_pending``.
 """
 
 from __future__ import annotations
@@ -53,7 +56,14 @@ from ride_vo.datasets.ground_truth import (
     associate_by_timestamp,
     read_ground_truth,
 )
-from ride_vo.datasets.images import frame_number, image_size_of, list_images, read_image
+from ride_vo.datasets.images import (
+    frame_number,
+    image_size_of,
+    list_images,
+    read_image,
+    read_or_defer,
+    size_problem,
+)
 from ride_vo.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -235,20 +245,31 @@ class StereoFolderSequence(Sequence):
         return self._png_depth_scale
 
     def _load(self, i: int) -> Frame:
+        return self._read(i, defer_right=False)
+
+    def _load_deferred(self, i: int) -> Frame:
+        return self._read(i, defer_right=True)
+
+    def _read(self, i: int, defer_right: bool) -> Frame:
+        """Frame ``i``; with ``defer_right`` the right image is checked up to its header
+        (readable, not empty or truncated, header size) and left to ``Frame.right_pending``
+        (:func:`~ride_vo.datasets.images.read_or_defer`)."""
         t = float(self.timestamps[i])
+        size = tuple(self.calibration.image_size)
         left, why = read_image(self.left_files[i])
         if left is None:
             return self._bad_frame(i, t, why or "unreadable")
-        right, why = read_image(self.right_files[i])
-        if right is None:
+        pending = None
+        if defer_right:
+            right, pending, why = read_or_defer(self.right_files[i], size)
+        else:
+            right, why = read_image(self.right_files[i])
+        if right is None and pending is None:
             return self._bad_frame(i, t, why or "unreadable")
-        size = tuple(self.calibration.image_size)
         for img, f in ((left, self.left_files[i]), (right, self.right_files[i])):
-            if image_size_of(img) != size:
-                w, h = image_size_of(img)
-                return self._bad_frame(
-                    i, t, f"{f}: image is {w}x{h}, calibration {size[0]}x{size[1]}"
-                )
+            problem = None if img is None else size_problem(f, image_size_of(img), size)
+            if problem:
+                return self._bad_frame(i, t, problem)
         try:
             depth = self._depth(i)
         except InputError as exc:
@@ -268,6 +289,7 @@ class StereoFolderSequence(Sequence):
             depth_mm=depth,
             T_wc=None if pose is None else pose.copy(),
             meta={"left_path": str(self.left_files[i]), "frame_number": self.frame_numbers[i]},
+            right_pending=pending,
         )
 
 
