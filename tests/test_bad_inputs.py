@@ -25,7 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from tracker_scene import make_sequence
+from tracker_scene import break_png_pixels, make_sequence
 
 N_BASE = 4  # frames of the rendered sequence every case starts from
 N_LONG = 1500  # frames of the sequence the signal cases stop mid-run
@@ -90,6 +90,7 @@ class Case:
     out: str = "out"  # the -o argument, relative to the case folder
     signal: int | None = None  # sent once the run has written its first summary
     skipped: int = 0  # frames recorded as skipped
+    lost: int = 0  # frames recorded as lost
 
 
 def _no_calibration(d: Path, base: Path) -> None:
@@ -125,6 +126,12 @@ def _truncated(d: Path, base: Path) -> None:
 
 def _empty(d: Path, base: Path) -> None:
     _frame(d, "right", 1).write_bytes(b"")
+
+
+def _right_undecodable(d: Path, base: Path) -> None:
+    """The first keyframe's right image: header and IEND intact, pixel data broken, so only
+    the decode the keyframe asks for finds it bad."""
+    break_png_pixels(_frame(d, "right", 0))
 
 
 def _not_an_image(d: Path, base: Path) -> None:
@@ -178,6 +185,13 @@ CASES: dict[str, Case] = {
         ("frame 2 skipped", "left/frame_0002.png", "not a decodable image"),
         "finished",
         skipped=1,
+    ),
+    "a keyframe's right image that does not decode": Case(
+        _right_undecodable,
+        0,
+        ("frame 0", "right image not usable", "right/frame_0000.png", "not a decodable image"),
+        "finished",
+        lost=1,
     ),
     "all frames skipped (every right image the wrong size)": Case(
         _all_right_small,
@@ -274,7 +288,9 @@ def test_bad_input_is_one_clear_line_and_valid_outputs(name, base, tmp_path) -> 
     ]
     assert len(rows) == s["frames_posed"]
     if case.outputs == "finished":
-        assert s["frames_processed"] == N_BASE and s["frames_posed"] == N_BASE - case.skipped
+        assert s["frames_processed"] == N_BASE
+        assert s["frames_posed"] == N_BASE - case.skipped - case.lost
+        assert len(s["lost_frames"]) == case.lost
     elif case.outputs == "failed":
         assert s["frames_posed"] == 0 and s["frames_processed"] == N_BASE
         assert s["error"] in lines[-1]

@@ -8,6 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from tracker_scene import break_png_pixels
 
 from ride_vo.datasets import open_sequence
 from ride_vo.datasets.base import StereoCalibration
@@ -220,14 +221,6 @@ def test_path_matching_no_format(tmp_path):
 # ---- the right image read without decoding (the tracker's intake) --------------------------
 
 
-def _corrupt_idat(path: Path) -> None:
-    """Break a PNG's pixel data, keeping its header (IHDR) and IEND: only a decode tells."""
-    data = bytearray(path.read_bytes())
-    m = len(data) // 2
-    data[m : m + 40] = b"\x00" * 40
-    path.write_bytes(bytes(data))
-
-
 def _with_exif(jpeg: bytes) -> bytes:
     """The JPEG with an (empty) APP1 Exif segment after SOI."""
     body = b"Exif\x00\x00" + b"\x00" * 8
@@ -303,7 +296,7 @@ def test_deferred_right_keeps_the_up_front_checks_and_their_messages(tmp_path):
 def test_a_right_image_that_only_a_decode_finds_bad_says_why(tmp_path):
     make_folder(tmp_path, n=2)
     f = tmp_path / "right" / "frame_1.png"
-    _corrupt_idat(f)
+    break_png_pixels(f)
     seq = open_sequence(tmp_path)
     eager = seq[1]
     assert not eager.ok and "not a decodable image" in eager.meta["error"]

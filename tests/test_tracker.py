@@ -7,7 +7,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from tracker_scene import make_sequence
+from tracker_scene import break_png_pixels, make_sequence
 
 from ride_vo import outputs
 from ride_vo.datasets import open_sequence
@@ -199,11 +199,110 @@ def test_an_internal_error_on_one_frame_does_not_stop_the_run(tmp_path, monkeypa
     assert "boom" in res.summary["lost_frames"][0]["reason"]
 
 
-def test_dataset_depth_is_used_when_present(tmp_path):
+def _count_right_decodes(monkeypatch, delay_s: float = 0.0) -> list[str]:
+    """The file names of the deferred right images decoded from now on (each taking at
+    least ``delay_s``)."""
+    import time
+
+    from ride_vo.datasets.images import PendingImage
+
+    decoded: list[str] = []
+    decode = PendingImage.decode
+
+    def counted(self):
+        decoded.append(self.path.name)
+        time.sleep(delay_s)
+        return decode(self)
+
+    monkeypatch.setattr(PendingImage, "decode", counted)
+    return decoded
+
+
+@pytest.mark.parametrize("prefetch", [0, 1])
+def test_right_images_are_decoded_for_keyframes_only_with_the_same_outputs(
+    tmp_path, monkeypatch, prefetch
+):
+    from ride_vo.datasets.stereo_folder import StereoFolderSequence
+
+    root, _ = make_sequence(tmp_path / "seq", n_frames=12, step_mm=1.5)
+    cfg = TrackerConfig(features="orb", record=False, prefetch_frames=prefetch)
+    decoded = _count_right_decodes(monkeypatch, delay_s=0.03)
+    lazy = track(open_sequence(root), cfg, tmp_path / "lazy")
+    keyframes = [r for r in lazy.frames if r.status == "keyframe"]
+    assert decoded == [f"frame_{r.index:04d}.png" for r in keyframes]
+    assert 2 <= len(keyframes) < len(lazy.frames) == 12
+    assert lazy.summary["right_image_errors"] == []
+    # a keyframe's decode is part of its read time, so the stages still sum to wall time
+    assert all(r.times_ms["read"] >= 30.0 for r in keyframes)
+    ms = lazy.summary["ms_per_frame"]
+    assert sum(ms.values()) == pytest.approx(lazy.summary["wall_ms_per_frame"], rel=1e-9)
+    # every right image decoded by the reader (as before the deferral): the same outputs
+    monkeypatch.setattr(StereoFolderSequence, "_load_deferred", StereoFolderSequence._load)
+    eager = track(open_sequence(root), cfg, tmp_path / "eager")
+    assert len(decoded) == len(keyframes)  # nothing deferred
+    for name in (outputs.TRAJECTORY, outputs.KEYFRAMES, outputs.POINTS):
+        assert (tmp_path / "lazy" / name).read_bytes() == (tmp_path / "eager" / name).read_bytes()
+    assert [(r.status, r.reason, r.kf) for r in lazy.frames] == [
+        (r.status, r.reason, r.kf) for r in eager.frames
+    ]
+
+
+def test_frame_input_decodes_its_right_image_once_and_keeps_why_it_failed():
+    from ride_vo.tracking.state import FrameInput
+
+    img, calls = np.zeros((4, 4), np.uint8), []
+
+    def decode():
+        calls.append(1)
+        return img, None
+
+    inp = FrameInput(0, decode_right=decode, rectify_right=lambda x: x + 1)
+    assert inp.rectified_right()[0, 0] == 1 and inp.raw_right() is img
+    assert inp.rectified_right()[0, 0] == 1 and len(calls) == 1 and not inp.right_error
+    bad = FrameInput(1, decode_right=lambda: (None, "r.png: not a decodable image"))
+    assert bad.rectified_right() is None and bad.right_error == "r.png: not a decodable image"
+
+    def broken():
+        raise ValueError("no decoder")
+
+    worse = FrameInput(2, decode_right=broken, rectify_right=lambda x: x)
+    assert worse.rectified_right() is None and worse.right_error == "ValueError: no decoder"
+    assert FrameInput(3).rectified_right() is None and not FrameInput(3).right_error
+
+
+def test_a_keyframe_whose_right_image_does_not_decode_goes_on_without_stereo_depth(tmp_path):
+    root, _ = make_sequence(tmp_path / "seq", n_frames=12, step_mm=1.5)
+    cfg = TrackerConfig(features="orb", record=False)
+    clean = track(open_sequence(root), cfg, tmp_path / "clean")
+    k = next(r.index for r in clean.frames if r.status == "keyframe" and r.index > 0)
+    bad = root / "right" / f"frame_{k:04d}.png"
+    break_png_pixels(bad)  # its header is fine: only the keyframe's decode finds it bad
+    assert open_sequence(root).load(k, defer_right=True).ok
+    res = track(open_sequence(root), cfg, tmp_path / "k")
+    s = res.summary
+    assert s["right_image_errors"] == [{"frame": k, "reason": f"{bad}: not a decodable image"}]
+    rec = res.frames[k]
+    assert rec.status in ("tracked", "keyframe")  # posed, as a frame without a right image
+    assert "right image not usable, no stereo depth" in rec.reason and str(bad) in rec.reason
+    assert s["frames_posed"] == 12 and not s["skipped_frames"] and not s["lost_frames"]
+    # the first frame's: no depth to start on, so the next frame starts the map
+    break_png_pixels(root / "right" / "frame_0000.png")
+    res = track(open_sequence(root), cfg, tmp_path / "first")
+    s = res.summary
+    assert [f["frame"] for f in s["lost_frames"]] == [0]
+    assert s["lost_frames"][0]["reason"].startswith("too few depth points to start; right image")
+    assert "frame_0000.png: not a decodable image" in s["lost_frames"][0]["reason"]
+    assert s["right_image_errors"][0]["frame"] == 0
+    assert s["segments"][0]["start_frame"] == 1 and s["frames_posed"] == 11
+
+
+def test_dataset_depth_is_used_when_present(tmp_path, monkeypatch):
     root, truth = make_sequence(tmp_path / "seq", n_frames=4, depth=True)
     seq = open_sequence(root)
     assert seq[0].depth_mm is not None
+    decoded = _count_right_decodes(monkeypatch)
     res = track(seq, TrackerConfig(features="sift", record=False), tmp_path / "out")
+    assert decoded == []  # depth from the dataset: no right image is ever decoded
     s = res.summary
     # exact depth everywhere: (almost) every keypoint gets a 3D point, no SGBM holes
     assert s["depth"]["dense_coverage_mean"] > 0.99

@@ -112,3 +112,13 @@ def make_sequence(
     write_tum(root / "groundtruth.txt", stamps, poses, unit_mm=False)
     (root / "times.txt").write_text("\n".join(f"{t:.6f}" for t in stamps) + "\n")
     return root, poses
+
+
+def break_png_pixels(path: str | Path) -> None:
+    """Break a PNG's pixel data (IDAT), keeping its header (IHDR) and IEND: a reader that
+    checks files up to their header accepts it, only a decode finds it bad."""
+    path = Path(path)
+    data = bytearray(path.read_bytes())
+    m = len(data) // 2
+    data[m : m + 40] = b"\x00" * 40
+    path.write_bytes(bytes(data))

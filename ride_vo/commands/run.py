@@ -130,8 +130,14 @@ def report(summary: dict, out: Path) -> str:
         f"  speed         {summary['fps']:.2f} frames/s end to end; ms/frame: "
         + ", ".join(f"{k} {v:.0f}" for k, v in ms.items()),
     ]
-    for lf in (summary["lost_frames"] + summary["skipped_frames"])[:5]:
+    listed = (summary["lost_frames"] + summary["skipped_frames"])[:5]
+    for lf in listed:
         lines.append(f"  frame {lf['frame']:>5}   {lf['reason']}")
+    shown = {lf["frame"] for lf in listed}  # a lost frame's reason names its right image
+    for e in [e for e in summary.get("right_image_errors", []) if e["frame"] not in shown][:5]:
+        lines.append(
+            f"  frame {e['frame']:>5}   right image not usable, no stereo depth: {e['reason']}"
+        )
     if summary.get("recording_error"):
         lines.append(
             f"  recording     stopped early ({summary['recording_error']}); the rest is complete"

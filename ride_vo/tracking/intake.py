@@ -45,7 +45,9 @@ class FrameSource:
 
     Times (ms) go to ``FrameInput.times_ms``: read, rectify (with the image check),
     features. A reader's error on one frame is a skipped frame, never an exception
-    (except InputError, which stops the run)."""
+    (except InputError, which stops the run). The right image is read undecoded where the
+    reader allows it (``seq.load(i, defer_right=True)``): a keyframe decodes it, and
+    counts that time as its ``read``."""
 
     def __init__(self, sequence: Any, rect: Any, extractor: Callable, cfg: TrackerConfig) -> None:
         self.seq, self.rect, self.extractor, self.cfg = sequence, rect, extractor, cfg
@@ -62,7 +64,7 @@ class FrameSource:
         times: dict[str, float] = {}
         t0 = time.perf_counter()
         try:
-            frame = self.seq[i]
+            frame = self.seq.load(i, defer_right=True)
             err = frame.meta.get("error") if frame.left is None or "error" in frame.meta else None
         except InputError:
             raise
@@ -76,8 +78,11 @@ class FrameSource:
             inp.skip = str(err or "no image")
             return inp
         inp.left_r = self.rect.rectify_left(frame.left)
-        if frame.right is not None:  # rectified when a keyframe needs it (stereo depth)
+        pending = frame.right_pending
+        if frame.right is not None or pending is not None:
+            # decoded (when deferred) and rectified when a keyframe needs it (stereo depth)
             inp.right_raw, inp.rectify_right = frame.right, self.rect.rectify_right
+            inp.decode_right = pending.decode if pending is not None else None
         inp.gray = to_gray(inp.left_r)
         inp.problem = image_problem(inp.gray, self.cfg)
         t2 = time.perf_counter()

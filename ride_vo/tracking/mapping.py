@@ -76,7 +76,9 @@ class Map:
         self, inp: FrameInput, f: Features, times: dict[str, float] | None = None
     ) -> tuple[np.ndarray, float]:
         """Z-depth (N,) mm at the keypoints, and the dense coverage used. The right image
-        is rectified here, on demand (its time goes to ``times["rectify"]``)."""
+        is decoded and rectified here, on demand (their times go to ``times["read"]`` and
+        ``times["rectify"]``); one that does not decode gives no depth, as a monocular
+        frame, with the reason in ``inp.right_error``."""
         from ride_vo.stereo_depth import keypoint_depth_sgbm, keypoint_depth_sparse, sample_map
 
         src = self.cfg.depth
@@ -88,9 +90,12 @@ class Map:
         if src == "dataset":
             return np.full(len(f), np.nan), 0.0
         t0 = time.perf_counter()
+        inp.raw_right()
+        t1 = time.perf_counter()
         right_r = inp.rectified_right()
         if times is not None:
-            add_ms(times, "rectify", t0, time.perf_counter())
+            add_ms(times, "read", t0, t1)
+            add_ms(times, "rectify", t1, time.perf_counter())
         if right_r is None:
             return np.full(len(f), np.nan), 0.0
         if src == "sparse":
@@ -126,7 +131,7 @@ class Map:
         z, coverage = self.keypoint_depth(inp, f, sub)
         t1 = time.perf_counter()
         add_ms(times, "depth", t0, t1)
-        for stage, ms in sub.items():  # the right image's rectification, not depth
+        for stage, ms in sub.items():  # the right image's decode and rectification, not depth
             times[stage] = times.get(stage, 0.0) + ms
             times["depth"] -= ms
         try:

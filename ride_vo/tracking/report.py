@@ -143,6 +143,7 @@ def build_summary(t: Any, final: bool) -> dict[str, Any]:
         "skipped_frames": [
             {"frame": r.index, "reason": r.reason} for r in fr if r.status == "skipped"
         ],
+        "right_image_errors": list(t.right_image_errors),
         "recoveries_on_older_keyframes": t.frontend.recoveries,
         "pnp_retries": t.frontend.pnp_retries,
         "pose_check_failures": t.check_failures,

@@ -26,14 +26,20 @@ class FrameInput:
     image (status 'skipped'); ``problem``: an image check that failed (black, blurred;
     status 'lost'). ``features`` is None for either.
 
-    The right image is rectified on demand (:meth:`rectified_right`): only keyframes need
-    it (stereo depth), so a tracked frame skips that remap."""
+    The right image is decoded and rectified on demand (:meth:`raw_right`,
+    :meth:`rectified_right`): only keyframes need it (stereo depth), so a tracked frame
+    skips its decode and remap. A decode that fails leaves the reason in ``right_error``
+    and the frame without a right image, as a monocular one."""
 
     index: int
     frame: Any = None  # the dataset's Frame (depth_mm, T_wc, timestamp)
     timestamp: float = float("nan")
     left_r: np.ndarray | None = None
     right_raw: np.ndarray | None = None  # the raw right image, None for a monocular frame
+    # decodes the right image when ``right_raw`` was left undecoded: () -> (image, None)
+    # or (None, reason)
+    decode_right: Callable[[], tuple[np.ndarray | None, str | None]] | None = None
+    right_error: str = ""  # why the right image could not be decoded (on demand)
     rectify_right: Callable[[np.ndarray], np.ndarray] | None = None
     gray: np.ndarray | None = None
     features: Features | None = None
@@ -43,10 +49,24 @@ class FrameInput:
     times_ms: dict[str, float] = field(default_factory=dict)
     _right_r: np.ndarray | None = field(default=None, repr=False)
 
+    def raw_right(self) -> np.ndarray | None:
+        """The raw right image (decoded once, on the first call, when it was deferred), or
+        None: a monocular frame, or one whose right image did not decode (``right_error``)."""
+        if self.right_raw is None and self.decode_right is not None:
+            decode, self.decode_right = self.decode_right, None
+            try:
+                self.right_raw, why = decode()
+            except Exception as e:  # a decoder's own error: the frame goes on without it
+                self.right_raw, why = None, f"{type(e).__name__}: {e}"
+            if self.right_raw is None:
+                self.right_error = why or "right image not decodable"
+        return self.right_raw
+
     def rectified_right(self) -> np.ndarray | None:
         """The rectified right image (computed once, on the first call), or None."""
-        if self._right_r is None and self.right_raw is not None and self.rectify_right:
-            self._right_r = self.rectify_right(self.right_raw)
+        right = self.raw_right()
+        if self._right_r is None and right is not None and self.rectify_right:
+            self._right_r = self.rectify_right(right)
         return self._right_r
 
 

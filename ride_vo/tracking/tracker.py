@@ -109,6 +109,8 @@ class Tracker:
         self.frames_by_index: dict[int, FrameRecord] = {}
         self.cur: Keyframe | None = None
         self.check_failures = 0
+        # frames whose right image a keyframe needed but that did not decode (frame, reason)
+        self.right_image_errors: list[dict[str, Any]] = []
         self.last_T_wc: np.ndarray | None = None
         self.gt = None
         self.gt_G0: np.ndarray | None = None
@@ -282,7 +284,18 @@ class Tracker:
             ev.messages.append(f"frame {i}: {inp.problem}")
         else:
             self._track_frame(inp, rec, ev, times)
+            if inp.right_error:
+                self._right_image_failed(inp, rec, ev)
         return rec
+
+    def _right_image_failed(self, inp: FrameInput, rec: FrameRecord, ev: FrameEvent) -> None:
+        """Record that the frame's right image, decoded for a keyframe, was not usable: the
+        frame went on without stereo depth (as a frame without a right image does)."""
+        why = f"right image not usable, no stereo depth: {inp.right_error}"
+        rec.reason = f"{rec.reason}; {why}" if rec.reason else why
+        self.right_image_errors.append({"frame": inp.index, "reason": inp.right_error})
+        ev.messages.append(f"frame {inp.index}: {why}")
+        log.warning("frame %d: %s", inp.index, why)
 
     def _track_frame(
         self, inp: FrameInput, rec: FrameRecord, ev: FrameEvent, times: dict[str, float]
