@@ -7,6 +7,10 @@ An observation with a z-depth becomes a ``GenericStereoFactor3D`` on the rectifi
 ``GenericProjectionFactorCal3_S2``. All image factors use a Huber loss; the oldest
 keyframe of the window gets a tight prior (the gauge), and Levenberg-Marquardt solves it.
 gtsam is imported inside the functions so the module imports cheaply.
+
+The observation list becomes arrays once (:class:`ObservationArrays`): the window checks,
+the GTSAM keys and the reprojection errors are numpy over them, and the only Python loop
+left per observation hands its factor to GTSAM.
 """
 
 from __future__ import annotations
@@ -16,6 +20,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ride_vo.geometry import inv_se3, reprojection_errors
+
+SYMBOL_INDEX_BITS = 56  # gtsam.Symbol(c, j).key() == ord(c) << 56 | j, 0 <= j < 2**56
 
 
 @dataclass
@@ -51,37 +57,172 @@ class WindowResult:
     outliers: set[tuple[int, int]] = field(default_factory=set)
 
 
+@dataclass
+class ObservationArrays:
+    """A list of :class:`Observation` as arrays, in the list's order: ``kf``, ``lm``
+    (N,) int64, ``uv`` (N,2) px, ``depth_mm`` (N,) mm (NaN: no depth)."""
+
+    kf: np.ndarray
+    lm: np.ndarray
+    uv: np.ndarray
+    depth_mm: np.ndarray
+
+    @classmethod
+    def of(cls, observations: list[Observation]) -> ObservationArrays:
+        n = len(observations)
+        return cls(
+            np.fromiter((o.kf for o in observations), np.int64, n),
+            np.fromiter((o.lm for o in observations), np.int64, n),
+            np.array([o.uv for o in observations], dtype=np.float64).reshape(n, 2),
+            np.fromiter((o.depth_mm for o in observations), np.float64, n),
+        )
+
+
+def symbol_keys(char: str, ids: np.ndarray) -> list[int]:
+    """``gtsam.symbol(char, j)`` of every id ``j`` (the 64-bit key ``ord(char) << 56 | j``),
+    as Python ints."""
+    ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+    if ids.size and (ids.min() < 0 or ids.max() >= 1 << SYMBOL_INDEX_BITS):
+        raise ValueError(f"gtsam symbol index outside [0, 2**{SYMBOL_INDEX_BITS})")
+    return ((ord(char) << SYMBOL_INDEX_BITS) | ids.astype(np.uint64)).tolist()
+
+
+def lookup(ids: np.ndarray, table: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Row in ``table`` (unique ids) of each of ``ids``, and whether it is there at all
+    (absent ids get row 0)."""
+    ids = np.asarray(ids, dtype=np.int64)
+    if len(table) == 0:
+        return np.zeros(len(ids), np.int64), np.zeros(len(ids), bool)
+    order = np.argsort(table, kind="stable")
+    pos = np.minimum(np.searchsorted(table[order], ids), len(table) - 1)
+    found = table[order[pos]] == ids
+    return np.where(found, order[pos], 0), found
+
+
+def point_table(points: dict[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Landmark ids (M,) and world points (M,3) mm of ``points``, in its order."""
+    ids = np.fromiter(points.keys(), np.int64, len(points))
+    X = np.array(list(points.values()), dtype=np.float64).reshape(len(points), 3)
+    return ids, X
+
+
+def usable_observations(
+    obs: ObservationArrays, poses: dict[int, np.ndarray], lm_ids: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Which observations have their keyframe in ``poses`` and their landmark in
+    ``lm_ids`` (N,) bool, and the landmark's row in ``lm_ids`` (N,)."""
+    row, has_point = lookup(obs.lm, lm_ids)
+    has_pose = np.isin(obs.kf, np.fromiter(poses.keys(), np.int64, len(poses)))
+    return has_point & has_pose, row
+
+
+def errors_by_keyframe(
+    K: np.ndarray, poses: dict[int, np.ndarray], kf: np.ndarray, X: np.ndarray, uv: np.ndarray
+) -> np.ndarray:
+    """Left-image reprojection error (px; inf behind the camera) of world points ``X``
+    (N,3) seen at ``uv`` (N,2) by keyframes ``kf`` (N,): one :func:`reprojection_errors`
+    per keyframe, over its observations in order."""
+    errs = np.empty(len(kf))
+    for k in dict.fromkeys(kf.tolist()):
+        rows = np.flatnonzero(kf == k)
+        errs[rows] = reprojection_errors(K, inv_se3(poses[k]), X[rows], uv[rows])
+    return errs
+
+
+def capped_mean(errs: np.ndarray, cap_px: float = 50.0) -> float:
+    """Mean of ``errs`` each capped at ``cap_px`` (0 when empty)."""
+    return float(np.minimum(errs, cap_px).mean()) if len(errs) else 0.0
+
+
 def observation_errors(
     K: np.ndarray,
     poses: dict[int, np.ndarray],
     points: dict[int, np.ndarray],
-    observations: list[Observation],
+    observations: list[Observation] | ObservationArrays,
 ) -> tuple[np.ndarray, list[int]]:
-    """Left-image reprojection error (px) of each usable observation, and their indices."""
-    idx = [i for i, o in enumerate(observations) if o.kf in poses and o.lm in points]
-    if not idx:
-        return np.zeros(0), idx
-    errs = np.empty(len(idx))
-    by_kf: dict[int, list[int]] = {}
-    for n, i in enumerate(idx):
-        by_kf.setdefault(observations[i].kf, []).append(n)
-    for kf, ns in by_kf.items():
-        X = np.array([points[observations[idx[n]].lm] for n in ns])
-        uv = np.array([observations[idx[n]].uv for n in ns])
-        errs[ns] = reprojection_errors(K, inv_se3(poses[kf]), X, uv)
-    return errs, idx
+    """Left-image reprojection error (px) of each usable observation (keyframe in
+    ``poses``, landmark in ``points``), and their indices."""
+    obs = observations
+    if not isinstance(obs, ObservationArrays):
+        obs = ObservationArrays.of(obs)
+    lm_ids, X = point_table(points)
+    usable, row = usable_observations(obs, poses, lm_ids)
+    idx = np.flatnonzero(usable)
+    if not len(idx):
+        return np.zeros(0), []
+    return errors_by_keyframe(K, poses, obs.kf[idx], X[row[idx]], obs.uv[idx]), idx.tolist()
 
 
 def mean_reprojection_error(
     K: np.ndarray,
     poses: dict[int, np.ndarray],
     points: dict[int, np.ndarray],
-    observations: list[Observation],
+    observations: list[Observation] | ObservationArrays,
     cap_px: float = 50.0,
 ) -> float:
     """Mean left-image reprojection error (px, each capped at ``cap_px``)."""
     errs, _ = observation_errors(K, poses, points, observations)
-    return float(np.minimum(errs, cap_px).mean()) if len(errs) else 0.0
+    return capped_mean(errs, cap_px)
+
+
+def graph_observations(
+    obs: ObservationArrays, usable: np.ndarray, min_depth_mm: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Which observations enter the graph (N,) bool, and which are stereo (N,) bool.
+
+    Of the ``usable`` ones, a stereo observation has a finite depth above
+    ``min_depth_mm``; a landmark needs a stereo observation or two views to be
+    determined, else its observations stay out.
+    """
+    with np.errstate(invalid="ignore"):
+        stereo = np.isfinite(obs.depth_mm) & (obs.depth_mm > min_depth_mm)
+    _, inv, count = np.unique(obs.lm[usable], return_inverse=True, return_counts=True)
+    determined = count >= 2
+    determined[inv[stereo[usable]]] = True
+    used = usable.copy()
+    used[usable] = determined[inv]
+    return used, stereo & used
+
+
+def add_image_factors(
+    graph,
+    K: np.ndarray,
+    baseline_mm: float,
+    obs: ObservationArrays,
+    idx: np.ndarray,
+    stereo: np.ndarray,
+    stereo_noise,
+    mono_noise,
+) -> None:
+    """Append one image factor per observation ``idx`` (in order) to the GTSAM ``graph``:
+    stereo where ``stereo[idx]``, else a monocular projection. Keys ``x<kf>``, ``l<lm>``."""
+    import gtsam
+
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    cal = gtsam.Cal3_S2(fx, fy, 0.0, cx, cy)
+    cal_st = gtsam.Cal3_S2Stereo(fx, fy, 0.0, cx, cy, float(baseline_mm))
+    u, v = obs.uv[idx, 0], obs.uv[idx, 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ur = u - fx * baseline_mm / obs.depth_mm[idx]
+    add, stereo_factor, mono_factor = (
+        graph.add,
+        gtsam.GenericStereoFactor3D,
+        gtsam.GenericProjectionFactorCal3_S2,
+    )
+    point, stereo_point = gtsam.Point2, gtsam.StereoPoint2
+    # Python floats and ints cross into C++ fastest
+    for st, xk, lk, ui, vi, uri in zip(
+        stereo[idx].tolist(),
+        symbol_keys("x", obs.kf[idx]),
+        symbol_keys("l", obs.lm[idx]),
+        u.tolist(),
+        v.tolist(),
+        ur.tolist(),
+    ):
+        if st:
+            add(stereo_factor(stereo_point(ui, uri, vi), stereo_noise, xk, lk, cal_st))
+        else:
+            add(mono_factor(point(ui, vi), mono_noise, xk, lk, cal))
 
 
 def refine_window(
@@ -102,20 +243,20 @@ def refine_window(
     import gtsam
 
     cfg = cfg or WindowConfig()
-    before = mean_reprojection_error(K, poses, points, observations)
     if not poses or not observations:
+        before = mean_reprojection_error(K, poses, points, observations)
         return WindowResult(dict(poses), dict(points), before, before, 0, ok=False)
     fixed = fixed if fixed is not None else [min(poses)]
+    obs = ObservationArrays.of(observations)
+    lm_ids, X0 = point_table(points)
+    usable, row = usable_observations(obs, poses, lm_ids)
+    iu = np.flatnonzero(usable)
+    before = capped_mean(errors_by_keyframe(K, poses, obs.kf[iu], X0[row[iu]], obs.uv[iu]))
+    used, stereo = graph_observations(obs, usable, cfg.min_depth_mm)
+    ig = np.flatnonzero(used)
+    if not len(ig):
+        return WindowResult(dict(poses), dict(points), before, before, 0, ok=False)
 
-    def X(i: int) -> int:
-        return gtsam.symbol("x", i)
-
-    def L(j: int) -> int:
-        return gtsam.symbol("l", j)
-
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    cal = gtsam.Cal3_S2(fx, fy, 0.0, cx, cy)
-    cal_st = gtsam.Cal3_S2Stereo(fx, fy, 0.0, cx, cy, float(baseline_mm))
     huber = gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_k)
     mono_noise = gtsam.noiseModel.Robust.Create(
         huber, gtsam.noiseModel.Isotropic.Sigma(2, cfg.pixel_sigma)
@@ -126,64 +267,31 @@ def refine_window(
             np.array([cfg.pixel_sigma, cfg.right_sigma, cfg.pixel_sigma])
         ),
     )
-
     graph = gtsam.NonlinearFactorGraph()
+    add_image_factors(graph, K, baseline_mm, obs, ig, stereo, st_noise, mono_noise)
+
+    pose_ids = list(poses)
+    pose_key = dict(zip(pose_ids, symbol_keys("x", pose_ids)))
     values = gtsam.Values()
-    used_lm: set[int] = set()
-    n_obs_lm: dict[int, int] = {}
-    stereo_lm: set[int] = set()
-    for o in observations:
-        if o.kf in poses and o.lm in points:
-            n_obs_lm[o.lm] = n_obs_lm.get(o.lm, 0) + 1
-            if np.isfinite(o.depth_mm) and o.depth_mm > cfg.min_depth_mm:
-                stereo_lm.add(o.lm)
-    for o in observations:
-        if o.kf not in poses or o.lm not in points:
-            continue
-        # a landmark needs depth or two views to be determined
-        if o.lm not in stereo_lm and n_obs_lm[o.lm] < 2:
-            continue
-        u, v = float(o.uv[0]), float(o.uv[1])
-        if np.isfinite(o.depth_mm) and o.depth_mm > cfg.min_depth_mm:
-            ur = u - fx * baseline_mm / o.depth_mm
-            graph.add(
-                gtsam.GenericStereoFactor3D(
-                    gtsam.StereoPoint2(u, ur, v), st_noise, X(o.kf), L(o.lm), cal_st
-                )
-            )
-        else:
-            graph.add(
-                gtsam.GenericProjectionFactorCal3_S2(
-                    gtsam.Point2(u, v), mono_noise, X(o.kf), L(o.lm), cal
-                )
-            )
-        used_lm.add(o.lm)
-    if not used_lm:
-        return WindowResult(dict(poses), dict(points), before, before, 0, ok=False)
+    for i, key in pose_key.items():
+        values.insert(key, gtsam.Pose3(np.asarray(poses[i], dtype=np.float64)))
     prior = gtsam.noiseModel.Diagonal.Sigmas(
         np.r_[np.full(3, cfg.prior_rot_sigma_rad), np.full(3, cfg.prior_trans_sigma_mm)]
     )
-    for i, T in poses.items():
-        values.insert(X(i), gtsam.Pose3(np.asarray(T, dtype=np.float64)))
     for i in fixed:
         if i in poses:
-            graph.add(
-                gtsam.PriorFactorPose3(
-                    X(i), gtsam.Pose3(np.asarray(poses[i], dtype=np.float64)), prior
-                )
-            )
-    for j in used_lm:
-        values.insert(L(j), gtsam.Point3(*np.asarray(points[j], dtype=np.float64)))
+            T = gtsam.Pose3(np.asarray(poses[i], dtype=np.float64))
+            graph.add(gtsam.PriorFactorPose3(pose_key[i], T, prior))
+    lm_rows = np.unique(row[ig])  # the graph's landmarks, as rows of lm_ids / X0
+    for key, X in zip(symbol_keys("l", lm_ids[lm_rows]), X0[lm_rows]):
+        values.insertPoint3(key, X)
     # a keyframe without any observation would make the system singular: pin it softly
-    seen = {o.kf for o in observations if o.lm in used_lm}
+    seen = set(obs.kf[ig].tolist())
     weak = gtsam.noiseModel.Isotropic.Sigma(6, 1e3)
-    for i in poses:
+    for i, key in pose_key.items():
         if i not in seen and i not in fixed:
-            graph.add(
-                gtsam.PriorFactorPose3(
-                    X(i), gtsam.Pose3(np.asarray(poses[i], dtype=np.float64)), weak
-                )
-            )
+            T = gtsam.Pose3(np.asarray(poses[i], dtype=np.float64))
+            graph.add(gtsam.PriorFactorPose3(key, T, weak))
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(cfg.max_iterations)
     params.setVerbosityLM("SILENT")
@@ -193,14 +301,18 @@ def refine_window(
         iters = int(opt.iterations())
     except RuntimeError:
         return WindowResult(dict(poses), dict(points), before, before, 0, ok=False)
-    new_poses = {i: result.atPose3(X(i)).matrix() for i in poses}
+
+    new_poses = {i: result.atPose3(key).matrix() for i, key in pose_key.items()}
+    # extractPoint3: every Point3 of the result in key order, i.e. by ascending landmark id
+    X1 = X0.copy()
+    X1[lm_rows[np.argsort(lm_ids[lm_rows])]] = gtsam.utilities.extractPoint3(result)
     new_points = dict(points)
-    for j in used_lm:
-        new_points[j] = np.asarray(result.atPoint3(L(j)), dtype=np.float64).reshape(3)
-    after = mean_reprojection_error(K, new_poses, new_points, observations)
+    new_points.update(zip(lm_ids[lm_rows].tolist(), X1[lm_rows]))
+    after = capped_mean(errors_by_keyframe(K, new_poses, obs.kf[iu], X1[row[iu]], obs.uv[iu]))
     if not np.isfinite(after) or after > before * 1.5 + 1.0:
         return WindowResult(dict(poses), dict(points), before, before, iters, ok=False)
-    errs, idx = observation_errors(K, new_poses, {j: new_points[j] for j in used_lm}, observations)
+    errs = errors_by_keyframe(K, new_poses, obs.kf[ig], X1[row[ig]], obs.uv[ig])
     limit = 3.0 * cfg.pixel_sigma * cfg.huber_k * 2
-    outl = {(observations[i].kf, observations[i].lm) for e, i in zip(errs, idx) if e > limit}
+    out = ig[errs > limit]
+    outl = set(zip(obs.kf[out].tolist(), obs.lm[out].tolist()))
     return WindowResult(new_poses, new_points, before, after, iters, ok=True, outliers=outl)
