@@ -26,9 +26,11 @@ Learning rate (the CPU recipe, RECIPE below; model/MODEL_CARD.md "Learning-rate 
 Adam at a peak of 1e-3, 100 warm-up iterations, cosine decay to 1e-5 over 1,050
 iterations, repeated (warm restarts, --schedule-cycle 1050); the committed run's cycles
 count from iteration 8,150, a new run's from where it starts. Keypoint labels: --keypoint-target
-peaks (the confidence label at the local maxima of the score map; model/MODEL_CARD.md
-"Keypoint target"). Options after CONFIG override the recipe, e.g. --lr 1e-4 --lr-schedule
-constant --keypoint-target cycle for the paper's constant 1e-4 and its labels.
+cycle (the paper's); a candidate gets a finishing phase of about 1,000 iterations on
+--keypoint-target peaks from a copy of the state (OUT=... bash tools/train.sh ride-t --resume
+--keypoint-target peaks --iterations N; model/MODEL_CARD.md "Keypoint target"). Options after
+CONFIG override the recipe, e.g. --lr 1e-4 --lr-schedule constant for the paper's constant
+1e-4.
 TXT
 }
 case "${1:-}" in -h|--help|"") usage; exit 0 ;; esac
@@ -51,9 +53,12 @@ render() {  # name seed motion deform
 }
 # the CPU recipe's learning rate: warm restarts of a 1e-3 cosine cycle (see --help)
 # (the cycles count from where the schedule first started: a resumed run keeps its start)
-# and L_K's peaks labels (model/MODEL_CARD.md "Keypoint target": the best detector of the A/B)
+# and L_K's cycle labels (the paper's): peaks labels give the best detector after ~1,000
+# iterations and flatten it after ~3,000, so they are a finishing phase for a candidate
+# (--keypoint-target peaks from a copy of the state), not the run's target
+# (model/MODEL_CARD.md "Keypoint target")
 RECIPE=(--lr 1e-3 --lr-schedule cosine --warmup 100 --lr-min 1e-5 --schedule-cycle 1050
-  --keypoint-target peaks)
+  --keypoint-target cycle)
 render roll_s11 11 roll breathing
 render gentle_s12 12 gentle none
 cmd=(.venv/bin/ride-vo train --config "$CONFIG"
