@@ -138,13 +138,11 @@ def observation_errors(
     K: np.ndarray,
     poses: dict[int, np.ndarray],
     points: dict[int, np.ndarray],
-    observations: list[Observation] | ObservationArrays,
+    observations: list[Observation],
 ) -> tuple[np.ndarray, list[int]]:
     """Left-image reprojection error (px) of each usable observation (keyframe in
     ``poses``, landmark in ``points``), and their indices."""
-    obs = observations
-    if not isinstance(obs, ObservationArrays):
-        obs = ObservationArrays.of(obs)
+    obs = ObservationArrays.of(observations)
     lm_ids, X = point_table(points)
     usable, row = usable_observations(obs, poses, lm_ids)
     idx = np.flatnonzero(usable)
@@ -157,7 +155,7 @@ def mean_reprojection_error(
     K: np.ndarray,
     poses: dict[int, np.ndarray],
     points: dict[int, np.ndarray],
-    observations: list[Observation] | ObservationArrays,
+    observations: list[Observation],
     cap_px: float = 50.0,
 ) -> float:
     """Mean left-image reprojection error (px, each capped at ``cap_px``)."""
@@ -272,16 +270,16 @@ def refine_window(
 
     pose_ids = list(poses)
     pose_key = dict(zip(pose_ids, symbol_keys("x", pose_ids)))
+    pose3 = {i: gtsam.Pose3(np.asarray(T, dtype=np.float64)) for i, T in poses.items()}
     values = gtsam.Values()
     for i, key in pose_key.items():
-        values.insert(key, gtsam.Pose3(np.asarray(poses[i], dtype=np.float64)))
+        values.insert(key, pose3[i])
     prior = gtsam.noiseModel.Diagonal.Sigmas(
         np.r_[np.full(3, cfg.prior_rot_sigma_rad), np.full(3, cfg.prior_trans_sigma_mm)]
     )
     for i in fixed:
         if i in poses:
-            T = gtsam.Pose3(np.asarray(poses[i], dtype=np.float64))
-            graph.add(gtsam.PriorFactorPose3(pose_key[i], T, prior))
+            graph.add(gtsam.PriorFactorPose3(pose_key[i], pose3[i], prior))
     lm_rows = np.unique(row[ig])  # the graph's landmarks, as rows of lm_ids / X0
     for key, X in zip(symbol_keys("l", lm_ids[lm_rows]), X0[lm_rows]):
         values.insertPoint3(key, X)
@@ -290,8 +288,7 @@ def refine_window(
     weak = gtsam.noiseModel.Isotropic.Sigma(6, 1e3)
     for i, key in pose_key.items():
         if i not in seen and i not in fixed:
-            T = gtsam.Pose3(np.asarray(poses[i], dtype=np.float64))
-            graph.add(gtsam.PriorFactorPose3(key, T, weak))
+            graph.add(gtsam.PriorFactorPose3(key, pose3[i], weak))
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(cfg.max_iterations)
     params.setVerbosityLM("SILENT")
