@@ -84,6 +84,16 @@ def test_peaks_labels_keep_the_confidence_only_at_its_local_maxima():
     assert torch.allclose(lab[peaks], conf[peaks]) and torch.all(lab[~peaks] == 0)
     with pytest.raises(ValueError, match="map shape"):
         losses.keypoint_labels(cycle, nll, "peaks")
+    # maxima: the same pixels, labelled 1 (a correct round trip) instead of P
+    lab1 = losses.keypoint_labels(cycle, nll, "maxima", ia, (H, W))
+    assert torch.all(lab1[peaks] == 1) and torch.all(lab1[~peaks] == 0)
+    # a wrong round trip is never a maximum's positive, whatever its P
+    wrong = cycle.clone()
+    wrong[1 * W + 1] = 0
+    lab2 = losses.keypoint_labels(wrong, nll, "maxima", ia, (H, W))
+    assert lab2[1 * W + 1] == 0 and lab2[1 * W + 2] == 1  # the neighbour becomes the maximum
+    with pytest.raises(ValueError, match="map shape"):
+        losses.keypoint_labels(cycle, nll, "maxima")
 
 
 def test_pair_losses_keypoint_target_changes_only_the_keypoint_term():
@@ -98,9 +108,14 @@ def test_pair_losses_keypoint_target_changes_only_the_keypoint_term():
     t_peaks = losses.pair_losses(
         la, lb, raw_a, raw_b, ia, ib, rot, keypoint_target="peaks", map_shape=(5, 6)
     )
+    t_max = losses.pair_losses(
+        la, lb, raw_a, raw_b, ia, ib, rot, keypoint_target="maxima", map_shape=(5, 6)
+    )
     for k in ("orientation", "description", "positives"):
         assert torch.allclose(t_cycle[k], t_conf[k])
         assert torch.allclose(t_cycle[k], t_peaks[k])
+        assert torch.allclose(t_cycle[k], t_max[k])
+    assert not torch.allclose(t_cycle["keypoint"], t_max["keypoint"])  # fewer positives
     assert t_cycle["positives"] > 0
     assert not torch.allclose(t_cycle["keypoint"], t_conf["keypoint"])
     assert not torch.allclose(t_conf["keypoint"], t_peaks["keypoint"])

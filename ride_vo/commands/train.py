@@ -92,11 +92,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
         "--keypoint-target",
-        choices=["cycle", "confidence", "blend", "peaks"],
+        choices=["cycle", "confidence", "blend", "peaks", "maxima"],
         default="cycle",
         help="L_K's labels: 1 where the descriptor's round trip is right (cycle, the paper "
         "and SiLK), that round trip's dual-softmax probability P (confidence), (1 + P) / 2 "
-        "(blend), or P only where it is the largest within the NMS window (peaks)",
+        "(blend), P only where it is the largest within the NMS window (peaks), or 1 at "
+        "those same maxima (maxima)",
     )
     p.add_argument(
         "--crop",

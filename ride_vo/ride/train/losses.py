@@ -236,7 +236,7 @@ def cycle_labels(
     return ((nn_ab[ia] == ib) & (nn_ba[ib] == ia)).float()
 
 
-KEYPOINT_TARGETS = ("cycle", "confidence", "blend", "peaks")
+KEYPOINT_TARGETS = ("cycle", "confidence", "blend", "peaks", "maxima")
 PEAK_RADIUS = 2  # the tracker's NMS radius (network-input px)
 
 
@@ -263,9 +263,10 @@ def keypoint_labels(
     """[M] labels of the correspondences: ``cycle`` (0/1 round trips, SiLK),
     ``confidence`` (the round trip times ``P = exp(-nll)``, the dual-softmax probability of
     the ground-truth pair, in [0, 1], no gradient), ``blend`` (their mean: a correct
-    round trip is labelled (1 + P) / 2, so it stays above every failed one) or ``peaks``
+    round trip is labelled (1 + P) / 2, so it stays above every failed one), ``peaks``
     (the confidence label where it is a local maximum on A's map, see :func:`local_peaks`;
-    needs A's pixel indices ``ia`` and the map ``shape``)."""
+    needs A's pixel indices ``ia`` and the map ``shape``) or ``maxima`` (1 at those same
+    local maxima, 0 elsewhere; the same inputs)."""
     if target == "cycle":
         return cycle
     p = torch.exp(-nll.detach().float()).clamp(0.0, 1.0)
@@ -274,10 +275,13 @@ def keypoint_labels(
         return conf
     if target == "blend":
         return cycle * (1.0 + p) / 2.0
-    if target == "peaks":
+    if target in ("peaks", "maxima"):
         if ia is None or shape is None:
-            raise ValueError("keypoint target 'peaks' needs the pixel indices and the map shape")
-        return conf * local_peaks(conf, ia, shape).float()
+            raise ValueError(
+                f"keypoint target {target!r} needs the pixel indices and the map shape"
+            )
+        peaks = local_peaks(conf, ia, shape).float()
+        return conf * peaks if target == "peaks" else cycle * peaks
     raise ValueError(f"keypoint target {target!r} is not one of {KEYPOINT_TARGETS}")
 
 
@@ -318,8 +322,8 @@ def pair_losses(
     inference); B at each correspondence by A's orientation there plus the ground-truth
     shift, elsewhere by its own estimate. For G = 1 (SiLK) nothing is rolled and L_O = 0.
     ``orientation_target``: "discrete" (the paper) or "continuous" (needs ``rot_frac``).
-    ``keypoint_target``: "cycle" (the paper), "confidence", "blend" or "peaks" (see
-    ``keypoint_labels``; "peaks" needs ``map_shape``, A's map (H, W)).
+    ``keypoint_target``: "cycle" (the paper), "confidence", "blend", "peaks" or "maxima"
+    (see ``keypoint_labels``; "peaks" and "maxima" need ``map_shape``, A's map (H, W)).
     Returns {"orientation", "description", "keypoint", "positives" (fraction of correct
     round trips, whichever target)}.
     """

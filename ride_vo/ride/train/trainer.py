@@ -74,7 +74,9 @@ class TrainConfig:
     seed: int = 0
     rotation_deg: float = 22.5
     orientation_target: str = "discrete"  # "discrete" (the paper) or "continuous"
-    keypoint_target: str = "cycle"  # "cycle" (the paper, SiLK), "confidence", "blend", "peaks"
+    keypoint_target: str = (
+        "cycle"  # "cycle" (the paper, SiLK), "confidence", "blend", "peaks", "maxima"
+    )
     val_every: int = 500
     val_pairs: int = 8
     val_topk: int = 500
