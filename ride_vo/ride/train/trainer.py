@@ -74,9 +74,8 @@ class TrainConfig:
     seed: int = 0
     rotation_deg: float = 22.5
     orientation_target: str = "discrete"  # "discrete" (the paper) or "continuous"
-    keypoint_target: str = (
-        "cycle"  # "cycle" (the paper, SiLK), "confidence", "blend", "peaks", "maxima"
-    )
+    # "cycle" (the paper, SiLK), "confidence", "blend", "peaks", "maxima"
+    keypoint_target: str = "cycle"
     val_every: int = 500
     val_pairs: int = 8
     val_topk: int = 500
