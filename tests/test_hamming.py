@@ -65,18 +65,34 @@ def test_shipped_graphs_are_what_build_graph_makes() -> None:
     pytest.importorskip("onnx")
     from importlib import resources
 
-    for columns, name in hamming.GRAPH_FILES.items():
-        shipped = resources.files("ride_vo").joinpath("graphs", name).read_bytes()
-        assert shipped == hamming.build_graph(columns), (
-            f"rebuild with tools/build_graphs.py ({name})"
-        )
+    shipped = resources.files("ride_vo").joinpath("graphs", hamming.GRAPH_FILE).read_bytes()
+    assert shipped == hamming.build_graph(), "rebuild with tools/build_graphs.py"
 
 
 def test_a_missing_packaged_graph_is_a_clear_error(monkeypatch, tmp_path) -> None:
     from ride_vo.errors import NotAvailableError
 
     monkeypatch.setattr(hamming, "_SESSIONS", {})
-    monkeypatch.setitem(hamming.GRAPH_FILES, False, "no_such_graph.onnx")
+    monkeypatch.setattr(hamming, "GRAPH_FILE", "no_such_graph.onnx")
     a = np.zeros((3, 32), np.uint8)
     with pytest.raises(NotAvailableError, match="no_such_graph.onnx"):
         hamming.knn(a, a, 1)
+
+
+def test_knn_on_wide_strings_and_the_int64_key() -> None:
+    rng = np.random.default_rng(6)
+    # 61-byte strings (AKAZE's width), a near copy of a so that distances span a wide range
+    a = rng.integers(0, 256, (120, 61), dtype=np.uint8)
+    b = np.concatenate([a[:40] ^ rng.integers(0, 2, (40, 61), dtype=np.uint8), a[40:90]])
+    h = _dense(a, b)
+    idx, dist, col = hamming.knn(a, b, 2, columns=True, rows_per_block=50)
+    order = np.argsort(h, axis=1, kind="stable")[:, :2]
+    np.testing.assert_array_equal(idx, order)
+    np.testing.assert_array_equal(dist, np.take_along_axis(h, order, 1).astype(np.float32))
+    np.testing.assert_array_equal(col, h.argmin(0))
+    # a width so large that the packed key of the column pass needs int64
+    bits = 1 << 30
+    prod = (bits - 2 * h).astype(np.int32)
+    start = np.full(len(b), np.iinfo(np.int64).max, np.int64)
+    _, arg = hamming._nearest_rows(prod, bits, 0, start, np.zeros(len(b), np.int64))
+    np.testing.assert_array_equal(arg, h.argmin(0))
