@@ -3,7 +3,8 @@
 - ``trajectory.txt``: TUM (``timestamp tx ty tz qx qy qz qw``), camera-to-world, metres,
   one row per frame that has a pose.
 - ``keyframes.txt``: the same for keyframes.
-- ``points.ply``: keyframe map points, ASCII PLY, millimetres (with RGB when known).
+- ``points.ply``: keyframe map points, binary little-endian PLY (float32 x, y, z in
+  millimetres, uint8 RGB), readable by Open3D, MeshLab, CloudCompare and plyfile.
 - ``summary.json``: run statistics (see :mod:`ride_vo.tracker`).
 
 Every writer goes through a temporary file and ``os.replace``, so an interrupted run always
@@ -45,37 +46,66 @@ def write_trajectory(
 
 
 def write_ply(path: str | Path, points_mm: np.ndarray, colors: np.ndarray | None = None) -> None:
-    """ASCII PLY of points (N,3) mm with optional uint8 RGB (N,3) (atomic)."""
+    """Binary little-endian PLY of points (N,3) mm as float32, with optional uint8 RGB
+    (N,3) (atomic). Binary because the map is rewritten while the run grows: ASCII
+    formatting cost ~3 us a point, this ~15 ns."""
     P = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
-    lines = [
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    header = [
         "ply",
-        "format ascii 1.0",
+        "format binary_little_endian 1.0",
         "comment units: millimetres, world = first keyframe's left camera",
-    ]
-    lines += [
         f"element vertex {len(P)}",
         "property float x",
         "property float y",
         "property float z",
     ]
     if colors is not None:
-        lines += ["property uchar red", "property uchar green", "property uchar blue"]
-    lines.append("end_header")
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+        header += ["property uchar red", "property uchar green", "property uchar blue"]
+    header.append("end_header")
+    rows = np.empty(len(P), dtype=fields)
+    rows["x"], rows["y"], rows["z"] = P.T
     if colors is not None:
         C = np.asarray(colors, dtype=np.uint8).reshape(-1, 3)
-        body = [f"{p[0]:.4f} {p[1]:.4f} {p[2]:.4f} {c[0]} {c[1]} {c[2]}" for p, c in zip(P, C)]
-    else:
-        body = [f"{p[0]:.4f} {p[1]:.4f} {p[2]:.4f}" for p in P]
-    _atomic_write_text(Path(path), "\n".join(lines + body) + "\n")
+        if len(C) != len(P):
+            raise ValueError(f"write_ply: {len(P)} points but {len(C)} colours")
+        rows["red"], rows["green"], rows["blue"] = C.T
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        fh.write(("\n".join(header) + "\n").encode("ascii"))
+        fh.write(rows.tobytes())
+    os.replace(tmp, path)
+
+
+_PLY_TYPES = {"float": "f4", "float32": "f4", "double": "f8", "float64": "f8", "uchar": "u1",
+              "uint8": "u1", "char": "i1", "int8": "i1", "ushort": "u2", "uint16": "u2",
+              "short": "i2", "int16": "i2", "uint": "u4", "uint32": "u4", "int": "i4",
+              "int32": "i4"}  # fmt: skip
 
 
 def read_ply_points(path: str | Path) -> np.ndarray:
-    """Read back the (N,3) points of an ASCII PLY written by :func:`write_ply`."""
-    lines = Path(path).read_text().splitlines()
+    """The (N,3) float64 x, y, z of a PLY point cloud with a single vertex element
+    (binary little/big endian, as :func:`write_ply` writes, or ASCII)."""
+    data = Path(path).read_bytes()
+    end = data.find(b"end_header")
+    if not data.startswith(b"ply") or end < 0:
+        raise ValueError(f"{path}: not a PLY file")
+    body_at = data.index(b"\n", end) + 1
+    lines = data[:end].decode("ascii", "replace").splitlines()
+    fmt = next(ln.split()[1] for ln in lines if ln.startswith("format"))
     n = next(int(ln.split()[2]) for ln in lines if ln.startswith("element vertex"))
-    start = lines.index("end_header") + 1
-    rows = [ln.split()[:3] for ln in lines[start : start + n]]
-    return np.array(rows, dtype=np.float64).reshape(-1, 3)
+    props = [ln.split() for ln in lines if ln.startswith("property")]
+    names = [p[-1] for p in props]
+    if fmt == "ascii":
+        rows = data[body_at:].decode("ascii").split("\n")[:n]
+        cols = [names.index(c) for c in ("x", "y", "z")]
+        return np.array([r.split() for r in rows], dtype=np.float64)[:, cols].reshape(-1, 3)
+    order = "<" if fmt == "binary_little_endian" else ">"
+    dtype = np.dtype([(p[-1], order + _PLY_TYPES[p[1]]) for p in props])
+    rows = np.frombuffer(data, dtype=dtype, count=n, offset=body_at)
+    return np.stack([rows["x"], rows["y"], rows["z"]], 1).astype(np.float64)
 
 
 def _jsonable(x: Any) -> Any:

@@ -16,6 +16,7 @@ import numpy as np
 from ride_vo import geometry as geo
 from ride_vo.features.base import Features
 from ride_vo.tracking.config import TrackerConfig
+from ride_vo.tracking.landmarks import Landmarks
 from ride_vo.tracking.state import FrameInput, FrameRecord, Keyframe, Tracked, add_ms
 
 
@@ -29,7 +30,8 @@ def rgb_at(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
 
 
 class Map:
-    """Keyframes, landmarks (id -> world point, mm) and observations, with their stats."""
+    """Keyframes, landmarks (:class:`Landmarks`: world points, mm, and colours) and
+    observations, with their stats."""
 
     def __init__(
         self,
@@ -51,8 +53,7 @@ class Map:
             lr_check=cfg.sgbm_lr_check,
         )
         self.keyframes: list[Keyframe] = []
-        self.landmarks: dict[int, np.ndarray] = {}
-        self.lm_color: dict[int, np.ndarray] = {}
+        self.landmarks = Landmarks()
         self.observations: list[Any] = []
         self.obs_by_kf: dict[int, list[Any]] = {}  # the same observations, per keyframe
         self.segment = -1
@@ -181,13 +182,9 @@ class Map:
             return None
         colors = rgb_at(inp.left_r, f.keypoints)
         Xw = geo.transform_points(T_wc, np.nan_to_num(pts_cam))
-        next_id = max(self.landmarks) + 1 if self.landmarks else 0
         kp = f.keypoints.astype(np.float64)
         new = np.flatnonzero((lm < 0) & np.isfinite(z))
-        lm[new] = np.arange(next_id, next_id + len(new))
-        for i in new.tolist():
-            self.landmarks[int(lm[i])] = Xw[i]
-            self.lm_color[int(lm[i])] = colors[i]
+        lm[new] = self.landmarks.add(Xw[new], colors[new])
         obs = [
             Observation(kid, int(lm[i]), kp[i], float(z[i]))
             for i in np.flatnonzero(lm >= 0).tolist()
@@ -248,7 +245,8 @@ class Map:
             return False
         obs = [o for o in obs if o.lm in lms]
         poses = {k.id: k.T_wc for k in win}
-        pts = {j: self.landmarks[j] for j in lms}
+        ids = list(lms)
+        pts = dict(zip(ids, self.landmarks.xyz(np.array(ids, np.int64))))
         res = refine_window(
             self.K,
             self.baseline,
@@ -270,7 +268,7 @@ class Map:
                 for k in win:
                     sel = k.landmark >= 0
                     if sel.any():
-                        Xw = np.array([self.landmarks[int(j)] for j in k.landmark[sel]])
+                        Xw = self.landmarks.xyz(k.landmark[sel])
                         k.points_cam[sel] = geo.transform_points(geo.inv_se3(k.T_wc), Xw)
         self.ba_stats.append(
             {

@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -153,21 +154,35 @@ class RecordingObserver:
 
 class OutputWriter:
     """trajectory.txt, keyframes.txt and summary.json, rewritten (atomically) every
-    ``write_every`` frames; points.ply (the whole map as ASCII, the costliest file) at every
-    ``PLY_EVERY``-th of those writes; all four at the end (also after Ctrl-C)."""
+    ``write_every`` frames; points.ply (the whole map, the largest file) at every
+    ``PLY_EVERY``-th of those writes; all four at the end (also after Ctrl-C).
+
+    Each periodic write rewrites files that grow with the run, so on a long run a write
+    is skipped until ``SPACING`` times the last one's duration has passed since it ended:
+    the periodic writes take at most about 1 / SPACING of the run's time, however long it
+    gets. The final files do not depend on it."""
 
     PLY_EVERY = 4
+    SPACING = 20.0
 
     def __init__(self, out_dir: Path, sequence_name: str, write_every: int) -> None:
         self.out, self.name, self.every = Path(out_dir), sequence_name, max(1, int(write_every))
         self.count = 0
         self.writes = 0
+        self._last_s = 0.0  # duration of the last periodic write
+        self._last_end = -float("inf")
 
     def on_frame(self, view: TrackerView, ev: FrameEvent) -> None:
         self.count += 1
-        if self.count % self.every == 0:
-            self.writes += 1
-            self.write(view, final=False, points=self.writes % self.PLY_EVERY == 1)
+        if self.count % self.every:
+            return
+        now = time.perf_counter()
+        if now - self._last_end < self.SPACING * self._last_s:
+            return
+        self.writes += 1
+        self.write(view, final=False, points=self.writes % self.PLY_EVERY == 1)
+        self._last_end = time.perf_counter()
+        self._last_s = self._last_end - now
 
     def on_finish(self, view: TrackerView) -> None:
         self.write(view, final=True, points=True)

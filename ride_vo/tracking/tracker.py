@@ -42,6 +42,7 @@ from ride_vo.tracking.config import TrackerConfig
 from ride_vo.tracking.frontend import FrontEnd
 from ride_vo.tracking.intake import FrameSource, Prefetcher
 from ride_vo.tracking.keyframes import need_keyframe
+from ride_vo.tracking.landmarks import Landmarks
 from ride_vo.tracking.mapping import Map
 from ride_vo.tracking.observers import FrameEvent, OutputWriter, RecordingObserver
 from ride_vo.tracking.report import build_summary
@@ -159,7 +160,7 @@ class Tracker:
         return self.map.keyframes
 
     @property
-    def landmarks(self) -> dict[int, np.ndarray]:
+    def landmarks(self) -> Landmarks:
         return self.map.landmarks
 
     def _pose(self, r: FrameRecord) -> np.ndarray | None:
@@ -170,9 +171,7 @@ class Tracker:
         return np.array(P).reshape(-1, 3)
 
     def map_points(self, limit: int) -> tuple[np.ndarray, np.ndarray]:
-        lms, col = self.map.landmarks, self.map.lm_color
-        ids = sorted(lms)[-limit:]
-        return np.array([lms[j] for j in ids]), np.array([col[j] for j in ids])
+        return self.map.landmarks.newest(limit)
 
     def posed(self) -> tuple[list[float], list[np.ndarray]]:
         """Timestamps and raw-left ``T_wc`` (mm, world = raw left camera of keyframe 0)."""
@@ -192,11 +191,8 @@ class Tracker:
         )
 
     def raw_map(self) -> tuple[np.ndarray, np.ndarray]:
-        lms, col = self.map.landmarks, self.map.lm_color
-        ids = sorted(lms)
-        P = np.array([self.S[:3, :3] @ lms[j] for j in ids]).reshape(-1, 3)
-        C = np.array([col[j] for j in ids]).reshape(-1, 3)
-        return P, C
+        P, C = self.map.landmarks.all()
+        return P @ self.S[:3, :3].T, C
 
     @property
     def recording_error(self) -> str | None:
