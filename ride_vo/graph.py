@@ -77,6 +77,27 @@ class ObservationArrays:
             np.fromiter((o.depth_mm for o in observations), np.float64, n),
         )
 
+    @classmethod
+    def as_arrays(cls, observations: list[Observation] | ObservationArrays) -> ObservationArrays:
+        return observations if isinstance(observations, cls) else cls.of(observations)
+
+    @classmethod
+    def concat(cls, parts: list[ObservationArrays]) -> ObservationArrays:
+        """The observations of ``parts``, one after the other."""
+        if not parts:
+            return cls(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0))
+        return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in FIELDS))
+
+    def take(self, idx: np.ndarray) -> ObservationArrays:
+        """The observations ``idx``, in that order."""
+        return ObservationArrays(*(getattr(self, f)[idx] for f in FIELDS))
+
+    def __len__(self) -> int:
+        return len(self.kf)
+
+
+FIELDS = ("kf", "lm", "uv", "depth_mm")
+
 
 def symbol_keys(char: str, ids: np.ndarray) -> list[int]:
     """``gtsam.symbol(char, j)`` of every id ``j`` (the 64-bit key ``ord(char) << 56 | j``),
@@ -138,11 +159,11 @@ def observation_errors(
     K: np.ndarray,
     poses: dict[int, np.ndarray],
     points: dict[int, np.ndarray],
-    observations: list[Observation],
+    observations: list[Observation] | ObservationArrays,
 ) -> tuple[np.ndarray, list[int]]:
     """Left-image reprojection error (px) of each usable observation (keyframe in
     ``poses``, landmark in ``points``), and their indices."""
-    obs = ObservationArrays.of(observations)
+    obs = ObservationArrays.as_arrays(observations)
     lm_ids, X = point_table(points)
     usable, row = usable_observations(obs, poses, lm_ids)
     idx = np.flatnonzero(usable)
@@ -155,7 +176,7 @@ def mean_reprojection_error(
     K: np.ndarray,
     poses: dict[int, np.ndarray],
     points: dict[int, np.ndarray],
-    observations: list[Observation],
+    observations: list[Observation] | ObservationArrays,
     cap_px: float = 50.0,
 ) -> float:
     """Mean left-image reprojection error (px, each capped at ``cap_px``)."""
@@ -228,7 +249,7 @@ def refine_window(
     baseline_mm: float,
     poses: dict[int, np.ndarray],
     points: dict[int, np.ndarray],
-    observations: list[Observation],
+    observations: list[Observation] | ObservationArrays,
     fixed: list[int] | None = None,
     cfg: WindowConfig | None = None,
 ) -> WindowResult:
@@ -241,11 +262,11 @@ def refine_window(
     import gtsam
 
     cfg = cfg or WindowConfig()
-    if not poses or not observations:
-        before = mean_reprojection_error(K, poses, points, observations)
+    obs = ObservationArrays.as_arrays(observations)
+    if not poses or not len(obs):
+        before = mean_reprojection_error(K, poses, points, obs)
         return WindowResult(dict(poses), dict(points), before, before, 0, ok=False)
     fixed = fixed if fixed is not None else [min(poses)]
-    obs = ObservationArrays.of(observations)
     lm_ids, X0 = point_table(points)
     usable, row = usable_observations(obs, poses, lm_ids)
     iu = np.flatnonzero(usable)

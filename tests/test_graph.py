@@ -193,6 +193,26 @@ def test_window_matches_per_observation_reference():
     assert res.points[max(pts)] is pts[max(pts)]
 
 
+def test_window_takes_observation_arrays_as_the_list_gives_them():
+    from ride_vo.graph import ObservationArrays
+
+    poses, pts, obs = _mixed_problem()
+    cfg = WindowConfig(right_sigma=4.0, max_iterations=10)
+    ref = refine_window(K, B, poses, pts, obs, fixed=[0], cfg=cfg)
+    arr = ObservationArrays.of(obs)
+    # split per keyframe and joined again, as the map keeps them
+    parts = [arr.take(np.flatnonzero(arr.kf == k)) for k in dict.fromkeys(arr.kf.tolist())]
+    joined = ObservationArrays.concat(parts)
+    order = np.concatenate([np.flatnonzero(arr.kf == k) for k in dict.fromkeys(arr.kf.tolist())])
+    res = refine_window(K, B, poses, pts, ObservationArrays.of([obs[i] for i in order]), [0], cfg)
+    res2 = refine_window(K, B, poses, pts, joined, fixed=[0], cfg=cfg)
+    assert len(joined) == len(obs) and len(ObservationArrays.concat([])) == 0
+    assert res2.iterations == res.iterations and res2.error_after_px == res.error_after_px
+    for i in poses:
+        np.testing.assert_array_equal(res2.poses[i], res.poses[i])
+    assert ref.ok and res.ok
+
+
 def test_observation_errors_per_observation():
     poses, pts, obs = _mixed_problem()
     errs, idx = observation_errors(K, poses, pts, obs)

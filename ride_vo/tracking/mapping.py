@@ -15,6 +15,7 @@ import numpy as np
 
 from ride_vo import geometry as geo
 from ride_vo.features.base import Features
+from ride_vo.graph import ObservationArrays
 from ride_vo.tracking.config import TrackerConfig
 from ride_vo.tracking.landmarks import Landmarks
 from ride_vo.tracking.state import FrameInput, FrameRecord, Keyframe, Tracked, add_ms
@@ -54,8 +55,7 @@ class Map:
         )
         self.keyframes: list[Keyframe] = []
         self.landmarks = Landmarks()
-        self.observations: list[Any] = []
-        self.obs_by_kf: dict[int, list[Any]] = {}  # the same observations, per keyframe
+        self.obs_by_kf: dict[int, Any] = {}  # keyframe id -> its graph.ObservationArrays
         self.segment = -1
         self.segments: list[dict[str, Any]] = []
         self.depth_stats: list[dict[str, float]] = []
@@ -149,8 +149,6 @@ class Map:
         T_wc: np.ndarray,
         tracked: Tracked | None,
     ) -> Keyframe | None:
-        from ride_vo.graph import Observation
-
         cfg = self.cfg
         z = np.where((z >= cfg.min_depth_mm) & (z <= cfg.max_depth_mm), z, np.nan)
         pts_cam = geo.backproject(self.K, f.keypoints, z)
@@ -185,12 +183,10 @@ class Map:
         kp = f.keypoints.astype(np.float64)
         new = np.flatnonzero((lm < 0) & np.isfinite(z))
         lm[new] = self.landmarks.add(Xw[new], colors[new])
-        obs = [
-            Observation(kid, int(lm[i]), kp[i], float(z[i]))
-            for i in np.flatnonzero(lm >= 0).tolist()
-        ]
-        self.observations.extend(obs)
-        self.obs_by_kf[kid] = obs
+        seen = np.flatnonzero(lm >= 0)
+        self.obs_by_kf[kid] = ObservationArrays(
+            np.full(len(seen), kid, np.int64), lm[seen].copy(), kp[seen], z[seen].astype(np.float64)
+        )
         kf = Keyframe(kid, inp.index, self.segment, T_wc.copy(), f, z, pts_cam, lm, colors)
         self.keyframes.append(kf)
         return kf
@@ -231,19 +227,19 @@ class Map:
         win = seg_kfs[-cfg.window_keyframes :]
         if len(win) < 2:
             return False
-        obs = [o for k in sorted(k.id for k in win) for o in self.obs_by_kf.get(k, [])]
+        obs = ObservationArrays.concat(
+            [self.obs_by_kf[k] for k in sorted(k.id for k in win) if k in self.obs_by_kf]
+        )
         # only landmarks seen by two or more keyframes of the window constrain the poses
-        count: dict[int, int] = {}
-        for o in obs:
-            count[o.lm] = count.get(o.lm, 0) + 1
-        shared = sorted(j for j, c in count.items() if c >= 2)
+        ids_seen, count = np.unique(obs.lm, return_counts=True)
+        shared = ids_seen[count >= 2].tolist()
         if len(shared) > cfg.ba_max_landmarks:
             rng = np.random.default_rng(len(self.keyframes))
             shared = sorted(rng.choice(shared, cfg.ba_max_landmarks, replace=False).tolist())
         lms = set(shared)
         if len(lms) < 10:
             return False
-        obs = [o for o in obs if o.lm in lms]
+        obs = obs.take(np.flatnonzero(np.isin(obs.lm, shared)))
         poses = {k.id: k.T_wc for k in win}
         ids = list(lms)
         pts = dict(zip(ids, self.landmarks.xyz(np.array(ids, np.int64))))
