@@ -394,3 +394,19 @@ def test_a_pnp_that_misses_within_its_budget_is_retried_before_tracking_is_lost(
     # without the retry, every frame after the first is lost
     res = track(open_sequence(root), replace(cfg, pnp_retry_iters=0), tmp_path / "no_retry")
     assert res.summary["pnp_retries"] == 0 and res.summary["tracking_losses"] >= 1
+
+
+def test_keyframes_beyond_recovery_drop_their_descriptors(tmp_path):
+    root, _ = make_sequence(tmp_path / "seq", n_frames=10)
+    cfg = TrackerConfig(features="sift", max_keypoints=800, record=False, recover_keyframes=1)
+    cfg = replace(cfg, kf_max_translation_ratio=0.0)  # a keyframe on every frame
+    res = track(open_sequence(root), cfg, tmp_path / "out")
+    kfs = res.keyframes
+    assert len(kfs) > 3
+    keep = cfg.recover_keyframes + 1
+    for k in kfs[:-keep]:  # never matched again: descriptors dropped, the rest kept
+        assert k.retired and k.features.descriptors.shape == (0, 128)
+        assert len(k.features.keypoints) == len(k.landmark) == len(k.points_cam) > 0
+    for k in kfs[-keep:]:
+        assert not k.retired and len(k.features.descriptors) == len(k.features.keypoints)
+    assert res.summary["frames_posed"] == 10

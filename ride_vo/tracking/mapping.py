@@ -7,6 +7,7 @@ Internal world = the rectified left camera of the first keyframe; poses ``T_wc``
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from typing import Any
@@ -69,7 +70,27 @@ class Map:
 
     def recovery_candidates(self, cur: Keyframe) -> list[Keyframe]:
         """Older keyframes of the current segment, newest first."""
-        return [k for k in reversed(self.keyframes) if k.segment == self.segment and k is not cur]
+        return [
+            k
+            for k in reversed(self.keyframes)
+            if k.segment == self.segment and k is not cur and not k.retired
+        ]
+
+    def retire_old_keyframes(self) -> None:
+        """Drop the descriptors of keyframes older than the newest ``recover_keyframes +
+        1``: tracking matches the current keyframe and recovery the newest
+        ``recover_keyframes`` before it, so those are never matched again, and their
+        descriptors are most of a keyframe's memory (ride-t: 2,000 x 64 float32 = 512 kB;
+        SIFT twice that). Poses, keypoints, depths, landmark ids and observations stay."""
+        keep = max(1, self.cfg.recover_keyframes + 1)
+        for k in reversed(self.keyframes[:-keep]):
+            if k.retired:
+                break
+            d = k.features.descriptors
+            k.features = dataclasses.replace(
+                k.features, descriptors=np.zeros((0,) + d.shape[1:], d.dtype)
+            )
+            k.retired = True
 
     # -- keyframes -------------------------------------------------------------------------
 
@@ -189,6 +210,7 @@ class Map:
         )
         kf = Keyframe(kid, inp.index, self.segment, T_wc.copy(), f, z, pts_cam, lm, colors)
         self.keyframes.append(kf)
+        self.retire_old_keyframes()
         return kf
 
     def start_segment(

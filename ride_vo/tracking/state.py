@@ -82,6 +82,7 @@ class Keyframe:
     landmark: np.ndarray  # (N,) landmark id, -1 none
     colors: np.ndarray  # (N,3) uint8 RGB
     ref_inliers: int | None = None
+    retired: bool = False  # never matched again: its descriptors were dropped
 
     @property
     def n_points(self) -> int:
