@@ -117,9 +117,9 @@ def knn(
                 if j + 1 < kk:
                     kept.append((c, v))
                     prod[rows, c] = np.iinfo(np.int32).min
-            for c, v in kept:
-                prod[rows, c] = v
-            if columns:
+            if columns:  # the column pass needs the products the row passes masked
+                for c, v in kept:
+                    prod[rows, c] = v
                 col_min, col_arg = _nearest_rows(prod, bits, r0, col_min, col_arg)
     return (I, D, col_arg) if columns else (I, D)
 

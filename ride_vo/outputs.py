@@ -29,10 +29,14 @@ SUMMARY = "summary.json"
 RECORDING = "run.rrd"
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
+    tmp.write_bytes(data)
     os.replace(tmp, path)
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    _atomic_write_bytes(path, text.encode())
 
 
 def write_trajectory(
@@ -71,12 +75,7 @@ def write_ply(path: str | Path, points_mm: np.ndarray, colors: np.ndarray | None
         if len(C) != len(P):
             raise ValueError(f"write_ply: {len(P)} points but {len(C)} colours")
         rows["red"], rows["green"], rows["blue"] = C.T
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(("\n".join(header) + "\n").encode("ascii"))
-        fh.write(rows.tobytes())
-    os.replace(tmp, path)
+    _atomic_write_bytes(Path(path), ("\n".join(header) + "\n").encode("ascii") + rows.tobytes())
 
 
 _PLY_TYPES = {"float": "f4", "float32": "f4", "double": "f8", "float64": "f8", "uchar": "u1",

@@ -7,7 +7,7 @@ whole map on every keyframe (the recording, ``points.ply``) stay linear in its s
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -51,9 +51,8 @@ class Landmarks:
             raise KeyError(f"landmark ids outside 0..{self._n - 1}")
         return ids
 
-    def xyz(self, ids: Iterable[int] | np.ndarray) -> np.ndarray:
+    def xyz(self, ids: np.ndarray) -> np.ndarray:
         """(n, 3) world points of ``ids`` (a copy)."""
-        ids = ids if isinstance(ids, np.ndarray) else np.array(list(ids), np.int64)
         return self._xyz[self._check(ids)]
 
     def __getitem__(self, i: int) -> np.ndarray:
@@ -64,7 +63,7 @@ class Landmarks:
         if not points:
             return
         ids = self._check(np.fromiter(points.keys(), np.int64, len(points)))
-        self._xyz[ids] = np.array([points[int(i)] for i in ids], np.float64).reshape(-1, 3)
+        self._xyz[ids] = np.array(list(points.values()), np.float64).reshape(-1, 3)
 
     def all(self) -> tuple[np.ndarray, np.ndarray]:
         """Every point (N, 3) mm and colour (N, 3) uint8, in id order (copies)."""
