@@ -10,7 +10,10 @@ Entity layout (all 3D in mm, the tracker's world = the first keyframe's left cam
 - ``world/trajectory/estimated``: the estimated camera path so far (LineStrips3D);
   ``world/trajectory/ground_truth`` when the sequence has one (static, expressed in the
   tracker's world by the first frame's pose); ``world/keyframes`` (Points3D).
-- ``world/map_points``: keyframe map points (Points3D).
+- ``world/map_points/<block>``: the map's points (Points3D), in blocks of 2,048
+  consecutive landmarks (``0000``, ``0001``, ...): on each keyframe the blocks that its
+  new points went into (as first measured), and at the last frame every block with the
+  refined positions; together they are the whole map at every frame.
 - ``plots/inliers_and_matches/{inliers,matches}``, ``plots/time_ms/<stage>``: scalar
   time series; ``events``: text log of losses, recoveries and skipped frames.
 
@@ -218,11 +221,14 @@ class Recorder:
                 self.rr.LineStrips3D([np.array(self._traj)], colors=[EST_COLOR], radii=[0.1]),
             )
 
-    def log_map(self, points_mm: np.ndarray, colors: np.ndarray | None = None) -> None:
+    def log_map(
+        self, points_mm: np.ndarray, colors: np.ndarray | None = None, block: int = 0
+    ) -> None:
+        """Block ``block`` of the map (replaces what that block showed before)."""
         if not self.enabled or len(points_mm) == 0:
             return
         self.rec.log(
-            "world/map_points",
+            f"world/map_points/{int(block):04d}",
             self.rr.Points3D(np.asarray(points_mm, dtype=np.float32), colors=colors, radii=[0.15]),
         )
 

@@ -54,8 +54,10 @@ def test_landmarks_grow_in_id_order() -> None:
     P, col = lm.all()
     np.testing.assert_array_equal(P, X)
     np.testing.assert_array_equal(col, C)
-    np.testing.assert_array_equal(lm.newest(2)[0], X[5:])
-    np.testing.assert_array_equal(lm.newest(100)[0], X)
+    np.testing.assert_array_equal(lm.slice(5, 7)[0], X[5:])
+    np.testing.assert_array_equal(lm.slice(0, 100)[0], X)
+    np.testing.assert_array_equal(lm.slice(3, 5)[1], C[3:5])
+    assert len(lm.slice(9, 12)[0]) == 0
     np.testing.assert_array_equal(lm.xyz(np.array([6, 0])), X[[6, 0]])
     np.testing.assert_array_equal(lm[4], X[4])
     lm.update({2: np.array([1.0, 2.0, 3.0])})

@@ -6,6 +6,7 @@ import numpy as np
 from tracker_scene import make_sequence
 
 from ride_vo.datasets import open_sequence
+from ride_vo.outputs import read_ply_points
 from ride_vo.recording import Recorder, rrd_entities
 from ride_vo.tracker import TrackerConfig, track
 
@@ -20,7 +21,7 @@ EXPECTED = {
     "/world/camera/image/matches": ("LineStrips2D:strips", "LineStrips2D:colors"),
     "/world/trajectory/estimated": ("LineStrips3D:strips",),
     "/world/trajectory/ground_truth": ("LineStrips3D:strips",),
-    "/world/map_points": ("Points3D:positions",),
+    "/world/map_points/0000": ("Points3D:positions",),
     "/world/keyframes": ("Points3D:positions",),
     "/plots/inliers_and_matches/inliers": ("Scalars:scalars",),
     "/plots/time_ms/features": ("Scalars:scalars",),
@@ -65,3 +66,34 @@ def test_disabled_recorder_is_a_no_op(tmp_path):
     rec.log_scalars(1, 2, {"a": 1.0})
     rec.close()
     assert list(tmp_path.iterdir()) == []
+
+
+def test_map_blocks_hold_the_whole_map_once(tmp_path, monkeypatch):
+    """The last logged value of every map block, together, is the final map: each point
+    once, however many keyframes saw it."""
+    import json
+
+    import rerun.chunk as rc
+
+    from ride_vo.tracking.observers import RecordingObserver
+
+    monkeypatch.setattr(RecordingObserver, "MAP_BLOCK", 64)  # several blocks on a short run
+    root, _ = make_sequence(tmp_path / "seq", n_frames=6)
+    track(open_sequence(root), TrackerConfig(features="orb", max_keypoints=800), tmp_path / "out")
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    last: dict[str, tuple[int, list]] = {}  # entity -> (frame, points)
+    for chunk in rc.RrdReader(str(tmp_path / "out" / "run.rrd")).stream().to_chunks():
+        path = str(chunk.entity_path)
+        if not path.startswith("/world/map_points/"):
+            continue
+        batch = chunk.to_record_batch()
+        for frame, pts in zip(
+            batch.column("frame").to_pylist(), batch.column("Points3D:positions").to_pylist()
+        ):
+            if pts is not None and (path not in last or frame >= last[path][0]):
+                last[path] = (frame, pts)
+    assert len(last) > 2, sorted(last)
+    P = np.concatenate([np.asarray(last[k][1], np.float64) for k in sorted(last)])
+    assert len(P) == summary["map_points"] > 100
+    # the refined map as points.ply has it (this sequence's rectification is the identity)
+    np.testing.assert_allclose(P, read_ply_points(tmp_path / "out" / "points.ply"), atol=1e-3)

@@ -69,7 +69,8 @@ class Landmarks:
         """Every point (N, 3) mm and colour (N, 3) uint8, in id order (copies)."""
         return self._xyz[: self._n].copy(), self._rgb[: self._n].copy()
 
-    def newest(self, limit: int) -> tuple[np.ndarray, np.ndarray]:
-        """The ``limit`` most recent points and colours (copies)."""
-        n0 = max(0, self._n - max(0, int(limit)))
-        return self._xyz[n0 : self._n].copy(), self._rgb[n0 : self._n].copy()
+    def slice(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
+        """Points and colours of ids ``start`` .. ``stop - 1`` (clipped to the map; copies)."""
+        i0, i1 = max(0, int(start)), min(self._n, int(stop))
+        i1 = max(i0, i1)
+        return self._xyz[i0:i1].copy(), self._rgb[i0:i1].copy()

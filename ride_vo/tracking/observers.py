@@ -45,7 +45,9 @@ class TrackerView(Protocol):
 
     def positions(self) -> np.ndarray: ...  # (N,3) mm, internal world, every posed frame
 
-    def map_points(self, limit: int) -> tuple[np.ndarray, np.ndarray]: ...  # newest points
+    def map_size(self) -> int: ...  # landmarks so far (ids 0 .. map_size - 1)
+
+    def map_points(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]: ...  # ids
 
     def posed(self) -> tuple[list[float], list[np.ndarray]]: ...  # raw-left T_wc, mm
 
@@ -64,15 +66,23 @@ class RecordingObserver:
     tracker goes on with the next frame: the recording holds the same rows either way. At
     most ``QUEUE_FRAMES`` frames wait (the tracker then waits, so memory stays bounded and
     the wait counts as the frame's ``record`` time). A recorder error, in either mode, stops
-    the recording with a warning (``failed`` says why) and never the run."""
+    the recording with a warning (``failed`` says why) and never the run.
+
+    The map goes in blocks of ``MAP_BLOCK`` consecutive landmarks
+    (``world/map_points/<block>``): a keyframe logs the blocks its new points went into, as
+    first measured, and the end of the run logs every block once more with the refined
+    positions. The recording grows with the map, not with the map times the keyframes, and
+    the viewer shows the whole map at every frame."""
 
     QUEUE_FRAMES = 4
+    MAP_BLOCK = 2048
 
     def __init__(
         self, recorder: Any, record_every: int, refine: bool, background: bool = False
     ) -> None:
         self.rec, self.every, self.refine = recorder, max(1, int(record_every)), refine
         self.failed: str | None = None
+        self._map_logged = 0  # landmarks logged so far
         self._jobs: queue.Queue | None = None
         self._worker: threading.Thread | None = None
         if background and getattr(recorder, "enabled", False):
@@ -81,7 +91,8 @@ class RecordingObserver:
             self._worker.start()
 
     def calls(self, view: TrackerView, ev: FrameEvent) -> list[tuple[str, tuple]]:
-        """The recorder calls for frame ``ev``: (method name, arguments), in order."""
+        """The recorder calls for frame ``ev``: (method name, arguments), in order. Call it
+        once per frame: it notes how much of the map it has handed over."""
         r = ev.record
         out: list[tuple[str, tuple]] = [("set_frame", (r.index,))]
         if ev.ground_truth is not None:
@@ -105,11 +116,21 @@ class RecordingObserver:
         T_wc = None if ev.T_wc is None else np.array(ev.T_wc, copy=True)
         out.append(("log_pose", (T_wc, ev.is_keyframe)))
         if ev.is_keyframe:
-            out.append(("log_map", view.map_points(30000)))
+            n = view.map_size()
+            out += self.map_calls(view, self._map_logged, n)
+            self._map_logged = n
             if ev.refined and self.refine:
                 out.append(("replace_trajectory", (view.positions(),)))
         out.append(("log_scalars", (r.inliers, r.matches, dict(r.times_ms))))
         return out
+
+    def map_calls(self, view: TrackerView, start: int, stop: int) -> list[tuple[str, tuple]]:
+        """``log_map`` of every block that holds ids ``start`` .. ``stop - 1``, whole."""
+        B = self.MAP_BLOCK
+        return [
+            ("log_map", (*view.map_points(b * B, min(stop, (b + 1) * B)), b))
+            for b in range(start // B, (stop + B - 1) // B)
+        ]
 
     def _apply(self, calls: list[tuple[str, tuple]]) -> None:
         for name, args in calls:
@@ -133,7 +154,11 @@ class RecordingObserver:
             self._apply_safely(calls)
 
     def on_frame(self, view: TrackerView, ev: FrameEvent) -> None:
-        calls = self.calls(view, ev)
+        self._submit(self.calls(view, ev))
+
+    def _submit(self, calls: list[tuple[str, tuple]]) -> None:
+        if not calls:
+            return
         if self._jobs is None:
             self._apply_safely(calls)
         else:
@@ -148,6 +173,8 @@ class RecordingObserver:
             self._worker, self._jobs = None, None
 
     def on_finish(self, view: TrackerView) -> None:
+        if self._map_logged:  # the refined map, at the last frame
+            self._submit(self.map_calls(view, 0, view.map_size()))
         self.flush()
         self.rec.close()
 

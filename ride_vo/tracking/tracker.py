@@ -170,8 +170,11 @@ class Tracker:
         P = [p[:3, 3] for p in (self.map.pose(r) for r in self.frames) if p is not None]
         return np.array(P).reshape(-1, 3)
 
-    def map_points(self, limit: int) -> tuple[np.ndarray, np.ndarray]:
-        return self.map.landmarks.newest(limit)
+    def map_size(self) -> int:
+        return len(self.map.landmarks)
+
+    def map_points(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
+        return self.map.landmarks.slice(start, stop)
 
     def posed(self) -> tuple[list[float], list[np.ndarray]]:
         """Timestamps and raw-left ``T_wc`` (mm, world = raw left camera of keyframe 0)."""
