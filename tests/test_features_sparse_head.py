@@ -164,3 +164,41 @@ def test_an_older_split_is_not_used_and_is_refused_when_named(tmp_path):
     assert RideExtractor(tmp_path / "ride-t.onnx").model_path == tmp_path / "ride-t.onnx"
     with pytest.raises(InputError, match="older export"):
         RideExtractor(tmp_path / "ride-t.trunk.onnx")
+
+
+def test_shipped_int8_trunk_runs_its_integer_kernels_without_saturating():
+    """onnxruntime's fused int8 convolutions on this CPU give what the QDQ graph means.
+
+    Without VNNI (AVX2 only) the uint8 x int8 kernels sum products in 16-bit pairs, which
+    can saturate; the unoptimised graph instead dequantises and convolves in float, the
+    exact arithmetic of the quantised model. On a real frame the two must agree to within
+    a few quantisation steps at every pixel and closely on average."""
+    import onnxruntime as ort
+
+    path = packaged_model_dir() / "ride-t.int8.trunk.onnx"
+
+    def session(level):
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = 1
+        so.graph_optimization_level = level
+        return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+
+    frame = Path("../shared/data/scared_d9_640/left")
+    img = None
+    if frame.is_dir():
+        files = sorted(frame.glob("*.jpg")) + sorted(frame.glob("*.png"))
+        img = cv2.imread(str(files[len(files) // 2]), cv2.IMREAD_GRAYSCALE) if files else None
+    if img is None:  # a textured stand-in where the shared data is absent
+        rng = np.random.default_rng(3)
+        img = cv2.GaussianBlur(rng.integers(0, 256, (512, 640), dtype=np.uint8), (0, 0), 2.0)
+    img = cv2.resize(img, (320, 256), interpolation=cv2.INTER_AREA).astype(np.float32) / 255
+    x = np.pad(img, 18, mode="reflect")[None, None]
+    fused = session(ort.GraphOptimizationLevel.ORT_ENABLE_ALL)
+    exact_graph = session(ort.GraphOptimizationLevel.ORT_DISABLE_ALL)
+    feed = {fused.get_inputs()[0].name: x}
+    for got, exact in zip(fused.run(None, feed), exact_graph.run(None, feed)):
+        span = float(np.abs(exact).max())
+        assert span > 0
+        err = np.abs(got - exact) / span
+        assert err.max() < 0.03, err.max()  # a handful of 1/255 steps, nowhere more
+        assert err.mean() < 5e-4, err.mean()  # quantisation of fp32 itself: ~1.4e-3
