@@ -83,6 +83,7 @@ class RecordingObserver:
         self.rec, self.every, self.refine = recorder, max(1, int(record_every)), refine
         self.failed: str | None = None
         self._map_logged = 0  # landmarks logged so far
+        self._last_frame: int | None = None  # the last frame handed over
         self._jobs: queue.Queue | None = None
         self._worker: threading.Thread | None = None
         if background and getattr(recorder, "enabled", False):
@@ -94,6 +95,7 @@ class RecordingObserver:
         """The recorder calls for frame ``ev``: (method name, arguments), in order. Call it
         once per frame: it notes how much of the map it has handed over."""
         r = ev.record
+        self._last_frame = r.index
         out: list[tuple[str, tuple]] = [("set_frame", (r.index,))]
         if ev.ground_truth is not None:
             out.append(("log_ground_truth", (ev.ground_truth,)))
@@ -173,8 +175,12 @@ class RecordingObserver:
             self._worker, self._jobs = None, None
 
     def on_finish(self, view: TrackerView) -> None:
-        if self._map_logged:  # the refined map, at the last frame
-            self._submit(self.map_calls(view, 0, view.map_size()))
+        if self._map_logged and self._last_frame is not None:  # the refined map, last frame
+            # the time is set again: after a flush these calls run on this thread, whose
+            # rerun time context is not the worker's
+            self._submit(
+                [("set_frame", (self._last_frame,))] + self.map_calls(view, 0, view.map_size())
+            )
         self.flush()
         self.rec.close()
 
