@@ -166,7 +166,7 @@ def test_an_older_split_is_not_used_and_is_refused_when_named(tmp_path):
         RideExtractor(tmp_path / "ride-t.trunk.onnx")
 
 
-def test_shipped_int8_trunk_runs_its_integer_kernels_without_saturating():
+def test_shipped_int8_trunk_runs_its_integer_kernels_without_saturating(scared_d9):
     """onnxruntime's fused int8 convolutions on this CPU give what the QDQ graph means.
 
     Without VNNI (AVX2 only) the uint8 x int8 kernels sum products in 16-bit pairs, which
@@ -183,14 +183,8 @@ def test_shipped_int8_trunk_runs_its_integer_kernels_without_saturating():
         so.graph_optimization_level = level
         return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
 
-    frame = Path("../shared/data/scared_d9_640/left")
-    img = None
-    if frame.is_dir():
-        files = sorted(frame.glob("*.jpg")) + sorted(frame.glob("*.png"))
-        img = cv2.imread(str(files[len(files) // 2]), cv2.IMREAD_GRAYSCALE) if files else None
-    if img is None:  # a textured stand-in where the shared data is absent
-        rng = np.random.default_rng(3)
-        img = cv2.GaussianBlur(rng.integers(0, 256, (512, 640), dtype=np.uint8), (0, 0), 2.0)
+    files = sorted((scared_d9 / "left").iterdir())
+    img = cv2.imread(str(files[len(files) // 2]), cv2.IMREAD_GRAYSCALE)
     img = cv2.resize(img, (320, 256), interpolation=cv2.INTER_AREA).astype(np.float32) / 255
     x = np.pad(img, 18, mode="reflect")[None, None]
     fused = session(ort.GraphOptimizationLevel.ORT_ENABLE_ALL)

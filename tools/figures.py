@@ -165,16 +165,10 @@ def render(path: Path, out: Path, frame: int | None = None) -> Path:
         K = np.array(kfs)
         ax3.scatter(K[:, 0], K[:, 1], K[:, 2], color=(0, 0.4, 0.8), s=12, label="keyframes")
     # the map: one entity per block of landmarks (an older recording: one entity)
-    map_paths = sorted(p for p in rows if p.startswith("/world/map_points"))
     mp, mc = [], []
-    for p in map_paths:
-        bp = _at(rows[p], frame, "Points3D:positions")
-        bc = _at(rows[p], frame, "Points3D:colors")
-        if bp:
-            mp += list(bp)
-            mc += list(bc) if bc and len(bc) == len(bp) else [None] * len(bp)
-    if any(c is None for c in mc):
-        mc = []
+    for p in sorted(p for p in rows if p.startswith("/world/map_points")):
+        mp += _at(rows[p], frame, "Points3D:positions") or []
+        mc += _at(rows[p], frame, "Points3D:colors") or []
     if mp:
         M = np.array(mp)
         sel = np.random.default_rng(0).permutation(len(M))[:4000]
