@@ -1,5 +1,6 @@
-"""Group alignment of the learned extractors: argmax (whole roll) and continuous (first
-circular harmonic + fractional DFT shift along the group axis)."""
+"""Group alignment of the learned extractors: argmax (whole roll), continuous (first
+circular harmonic + fractional DFT shift along the group axis) and peak (argmax + the
+parabola through the peak bin and its neighbours, + the same fractional shift)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from ride_vo.features.ride import (
     align_sparse,
     continuous_orientation,
     fractional_group_shift,
+    peak_orientation,
 )
 
 G = 8
@@ -104,6 +106,44 @@ def test_continuous_equals_argmax_at_integer_orientations():
     np.testing.assert_allclose(dc, da, atol=1e-5)
 
 
+def test_peak_orientation_is_the_parabola_vertex_and_ignores_other_modes():
+    g = np.arange(G)
+    for g0 in (0.0, 0.3, 2.5, 3.9, 7.6, 7.95):
+        d = (g - g0 + G / 2) % G - G / 2  # circular distance to g0
+        h = 4.0 - d**2  # a parabola around g0: its vertex exactly
+        assert peak_orientation(h) == pytest.approx(g0 % G, abs=1e-9)
+        assert 0.0 <= peak_orientation(h) < G
+    # two modes: the first harmonic is pulled between them, the peak is not
+    h = np.array([0.0, 1.0, 5.0, 1.0, 0.0, 4.0, 0.0, 0.0])
+    assert peak_orientation(h) == pytest.approx(2.0, abs=1e-12)
+    assert abs(continuous_orientation(h) - 2.0) > 0.3
+    # a flat histogram: the argmax (bin 0), no offset
+    assert peak_orientation(np.zeros(G)) == 0.0
+
+
+def test_peak_orientation_adds_integer_rolls_exactly():
+    rng = np.random.default_rng(4)
+    h = rng.normal(size=(200, G))
+    o = peak_orientation(h)
+    for s in (1, 3, 4, 7):
+        o_s = peak_orientation(np.roll(h, s, axis=-1))
+        np.testing.assert_allclose((o_s - o - s + G / 2) % G - G / 2, 0.0, atol=1e-12)
+
+
+def test_peak_alignment_equals_argmax_at_symmetric_peaks():
+    rng = np.random.default_rng(5)
+    N, C = 20, 3
+    g = np.arange(G)
+    peaks = rng.integers(0, G, size=N)
+    fields = rng.normal(size=(N, C, G))
+    fields[:, 0] = 3.0 * np.cos(2 * np.pi * (g[None] - peaks[:, None]) / G)
+    raw = fields.reshape(N, C * G).astype(np.float32)
+    oa, da = align_sparse(raw, G, "argmax")
+    op, dp = align_sparse(raw, G, "peak")
+    np.testing.assert_allclose(op, peaks, atol=1e-5)
+    np.testing.assert_allclose(dp, da, atol=1e-5)
+
+
 def test_unknown_alignment_is_an_input_error():
     with pytest.raises(InputError, match="alignment"):
         align_sparse(np.zeros((2, 16), np.float32), G, "nearest")
@@ -134,7 +174,7 @@ def real_crop(scared_d9):
     return np.ascontiguousarray(gray[h // 2 - 56 : h // 2 + 56, w // 2 - 72 : w // 2 + 72])
 
 
-@pytest.mark.parametrize("alignment", ["argmax", "continuous"])
+@pytest.mark.parametrize("alignment", ["argmax", "continuous", "peak"])
 @pytest.mark.parametrize("k", [1, 2, 3])
 def test_quarter_turn_invariance_on_a_real_frame(shipped_ride_t, real_crop, alignment, k):
     """np.rot90 by k (counter-clockwise as displayed): every pixel's descriptor is the same
@@ -155,7 +195,7 @@ def test_quarter_turn_invariance_on_a_real_frame(shipped_ride_t, real_crop, alig
     np.testing.assert_allclose(f1.descriptors[j], f0.descriptors, atol=2e-4)
     dori = (f1.orientations[j] - f0.orientations - 90.0 * k + 180.0) % 360.0 - 180.0
     np.testing.assert_allclose(dori, 0.0, atol=1e-2)
-    if alignment == "continuous":  # continuous degrees, not multiples of 45
+    if alignment != "argmax":  # continuous degrees, not multiples of 45
         assert np.mean(np.abs((f0.orientations + 22.5) % 45.0 - 22.5) > 1.0) > 0.5
     else:
         assert np.all(f0.orientations % 45.0 == 0.0)

@@ -51,7 +51,7 @@ def _methods_args(p: argparse.ArgumentParser, features: list[str], matchers: lis
     p.add_argument(
         "--alignment",
         nargs="+",
-        choices=["argmax", "continuous"],
+        choices=["argmax", "continuous", "peak"],
         default=["argmax"],
         help="group alignment of the learned extractors: argmax (roll by the histogram's "
         "argmax, default) and/or continuous (fractional shift by its first circular "

@@ -7,8 +7,9 @@ Pipeline of ``RideExtractor.__call__``: BGR -> gray (cv2.COLOR_BGR2GRAY), option
 to ``input_size`` (cv2.INTER_AREA when shrinking, INTER_LINEAR otherwise), uint8 / 255,
 (x - mean) / std, the network (dense score map and raw descriptor fields), then in numpy:
 score threshold, border margin, optional NMS, top-k, and at the kept pixels only the
-orientation (argmax of the histogram field, or with ``alignment="continuous"`` the angle of
-its first circular harmonic), the group alignment (cyclic shift of every field by minus the
+orientation (argmax of the histogram field; with ``alignment="continuous"`` the angle of
+its first circular harmonic; with ``"peak"`` the argmax refined by the parabola through its
+bin and its two neighbours), the group alignment (cyclic shift of every field by minus the
 orientation: a whole roll, or a fractional DFT shift, :func:`fractional_group_shift`) and
 the L2 normalisation.
 
@@ -27,8 +28,8 @@ pixel-centre alignment), the same for y.
 Orientations: degrees in [0, 360), orientation * 360/G (45 for C8), counter-clockwise as
 displayed (image y axis down): a feature whose image content is rotated by +45 degrees
 counter-clockwise on screen gets an orientation 45 degrees larger. Multiples of 360/G with
-``alignment="argmax"`` (the default), continuous degrees with ``"continuous"``. NaN for
-upright (SiLK) models.
+``alignment="argmax"`` (the default), continuous degrees with ``"continuous"`` and
+``"peak"``. NaN for upright (SiLK) models.
 """
 
 from __future__ import annotations
@@ -159,7 +160,7 @@ def subpixel_offsets(
     return dx, dy
 
 
-ALIGNMENTS = ("argmax", "continuous")
+ALIGNMENTS = ("argmax", "continuous", "peak")
 
 
 def continuous_orientation(hist: np.ndarray, softmax: bool = False) -> np.ndarray:
@@ -183,6 +184,31 @@ def continuous_orientation(hist: np.ndarray, softmax: bool = False) -> np.ndarra
     c = v @ np.exp(-2j * np.pi * np.arange(G) / G)
     phi = np.mod(-np.angle(c) * G / (2 * np.pi), G)
     return np.where(phi >= G, phi - G, phi)  # np.mod(-1e-17, G) rounds to G
+
+
+def peak_orientation(hist: np.ndarray) -> np.ndarray:
+    """Orientation, in group units in [0, G), from the histogram's peak alone.
+
+    hist: (..., G). The argmax bin g plus the vertex of the parabola through it and its two
+    circular neighbours, ``g + (V[g-1] - V[g+1]) / (2 (V[g-1] - 2 V[g] + V[g+1]))``,
+    clipped to +-0.5 (0 where the three are collinear). Unlike
+    :func:`continuous_orientation` it ignores the bins away from the peak, so a second mode
+    of the histogram does not pull the angle; like it, it adds exactly s when the
+    histogram is rolled by an integer s.
+    """
+    v = np.asarray(hist, dtype=np.float64)
+    G = v.shape[-1]
+    g = v.argmax(axis=-1)
+
+    def bin_value(k: np.ndarray) -> np.ndarray:
+        return np.take_along_axis(v, (k % G)[..., None], axis=-1)[..., 0]
+
+    left, mid, right = bin_value(g - 1), bin_value(g), bin_value(g + 1)
+    den = left - 2.0 * mid + right
+    with np.errstate(divide="ignore", invalid="ignore"):
+        off = np.where(den < 0, 0.5 * (left - right) / den, 0.0)
+    phi = np.mod(g + np.clip(off, -0.5, 0.5), G)
+    return np.where(phi >= G, phi - G, phi)
 
 
 def fractional_group_shift(x: np.ndarray, shift: np.ndarray | float) -> np.ndarray:
@@ -219,13 +245,17 @@ def align_sparse(
     of the raw histogram (it scored 0.01-0.02 MMA@3 above the softmaxed one on training
     frames 1 and 22 of scared_d9_640 at 15-65 degrees), and every field shifted by ``-orient`` with
     :func:`fractional_group_shift` (equal to the argmax mode's roll wherever orient is an
-    integer). desc (N, C_D*G) float32.
+    integer). ``alignment="peak"``: the same with :func:`peak_orientation` (the argmax bin
+    plus a parabola's sub-bin offset). desc (N, C_D*G) float32.
     """
     N, D = raw.shape
     G = group_order
     fields = raw.reshape(N, D // G, G)
-    if alignment == "continuous":
-        orient = continuous_orientation(fields[:, 0, :])
+    if alignment in ("continuous", "peak"):
+        hist = fields[:, 0, :]
+        orient = (
+            continuous_orientation(hist) if alignment == "continuous" else peak_orientation(hist)
+        )
         aligned = fractional_group_shift(fields, -orient[:, None]).reshape(N, D)
         return orient, l2_normalise(aligned)
     if alignment != "argmax":
@@ -402,9 +432,9 @@ class RideExtractor:
         if alignment not in ALIGNMENTS:
             raise InputError(f"alignment {alignment!r}: choose from {', '.join(ALIGNMENTS)}")
         raw_layout = "desc_raw" in self.meta["outputs"] or "trunk" in self.meta["outputs"]
-        if alignment == "continuous" and not raw_layout:
+        if alignment != "argmax" and not raw_layout:
             raise InputError(
-                f"model {self.model_path}: alignment 'continuous' needs the raw output layout "
+                f"model {self.model_path}: alignment {alignment!r} needs the raw output layout "
                 "(this graph outputs argmax-aligned descriptors; re-export with the raw layout)"
             )
         self.alignment = alignment

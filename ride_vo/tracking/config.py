@@ -26,7 +26,8 @@ class TrackerConfig:
     # SCARED d9 0:100 (Sim(3) 0.188 -> 0.231 mm, SE(3) 0.441 -> 0.482)
     subpixel: bool = False
     # learned features: group alignment, argmax (roll by the orientation histogram's argmax)
-    # | continuous (fractional shift by its first circular harmonic); see docs/RESULTS.md 1a
+    # | continuous (fractional shift by its first circular harmonic) | peak (fractional shift by
+    # the argmax refined by a parabola through its neighbours); see docs/RESULTS.md 1a
     alignment: str = "argmax"
     matcher: str = "auto"  # mnn | ratio | dual_softmax | auto (learned: mnn, else ratio)
     ratio: float = 0.85
