@@ -244,3 +244,49 @@ def test_continuous_orientation_loss_equals_discrete_at_integer_shifts_and_is_mi
     assert torch.allclose(lt, entropy, atol=1e-5)  # the minimum: B turned back is A exactly
     with pytest.raises(ValueError):
         losses.orientation_loss(ha, hb, ia, ib, rot, None, "continuous")
+
+
+def _band_limited(g, shape):
+    spec = torch.fft.rfft(torch.randn(*shape, generator=g, dtype=torch.float64), dim=-2)
+    spec[..., -1, :] = 0  # no Nyquist term: fractional shifts are exactly invertible
+    return torch.fft.irfft(spec, n=shape[-2], dim=-2).float()
+
+
+def test_peak_orientation_matches_the_inference_twin():
+    from ride_vo.features.ride import peak_orientation as peak_np
+
+    h = torch.randn(8, 200, generator=torch.Generator().manual_seed(5))
+    got = losses.peak_orientation(h).numpy()
+    np.testing.assert_allclose(got, peak_np(h.t().numpy()), atol=1e-6)
+    assert np.all((got >= 0) & (got < 8))
+
+
+def test_peak_train_alignment_aligns_fractionally_rotated_fields_exactly():
+    """B's fields are A's shifted by a known fraction of an element at every
+    correspondence: peak alignment (B by A's peak orientation + rot_frac) gives B the same
+    descriptors as A, and a lower L_D than whole rolls by the rounded shift; argmax keeps
+    the paper's path (the default)."""
+    g = torch.Generator().manual_seed(6)
+    C, G, N = 4, 8, 30
+    raw_a = _band_limited(g, (C, G, N))
+    s = torch.rand(N, generator=g, dtype=torch.float64) * 8.0
+    raw_b = losses.roll_group_fractional(raw_a, -s)  # e2cnn: B = A rolled by +s
+    oa = losses.peak_orientation(raw_a[0])
+    da = losses.aligned_descriptors(raw_a, oa)
+    db = losses.aligned_descriptors(raw_b, torch.remainder(oa + s, G))
+    torch.testing.assert_close(db, da, atol=1e-5, rtol=0)
+    ia = ib = torch.arange(N)
+    rot = torch.remainder(torch.round(s), G).long()
+    la, lb = torch.zeros(N), torch.zeros(N)
+    t_arg = losses.pair_losses(la, lb, raw_a, raw_b, ia, ib, rot, rot_frac=s)
+    t_peak = losses.pair_losses(
+        la, lb, raw_a, raw_b, ia, ib, rot, rot_frac=s, train_alignment="peak"
+    )
+    t_default = losses.pair_losses(la, lb, raw_a, raw_b, ia, ib, rot)
+    assert t_peak["description"] < t_arg["description"]
+    torch.testing.assert_close(t_default["description"], t_arg["description"])
+    torch.testing.assert_close(t_peak["orientation"], t_arg["orientation"])  # L_O unchanged
+    with pytest.raises(ValueError, match="rot_frac"):
+        losses.pair_losses(la, lb, raw_a, raw_b, ia, ib, rot, train_alignment="peak")
+    with pytest.raises(ValueError, match="train alignment"):
+        losses.pair_losses(la, lb, raw_a, raw_b, ia, ib, rot, train_alignment="round")

@@ -88,6 +88,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="L_O's target: B's histogram shifted back by the nearest group element "
         "(discrete, the paper) or by the exact local rotation (continuous)",
     )
+    p.add_argument(
+        "--train-alignment",
+        choices=["argmax", "peak"],
+        default="argmax",
+        help="descriptor alignment in L_D: whole rolls by the histogram's argmax (argmax, the "
+        "paper) or fractional shifts by its parabola-refined peak, B's by A's plus the exact "
+        "local rotation (peak, as inference with alignment 'peak')",
+    )
     p.add_argument("--block", type=int, default=2048, help="score-matrix rows per block")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
@@ -216,6 +224,7 @@ def main(args: argparse.Namespace) -> int:
         rotation_deg=args.rotation,
         orientation_target=args.orientation_target,
         keypoint_target=args.keypoint_target,
+        train_alignment=args.train_alignment,
         val_every=args.val_every,
         val_pairs=args.val_pairs,
         best_by=args.best_by,

@@ -98,10 +98,34 @@ def orientation_loss(
 
 
 def aligned_descriptors(desc_raw: torch.Tensor, orient: torch.Tensor) -> torch.Tensor:
-    """[C_D, G, N] raw fields, [N] orientation -> [N, C_D*G] aligned, L2-normalised."""
+    """[C_D, G, N] raw fields, [N] orientation -> [N, C_D*G] aligned, L2-normalised.
+
+    An integer ``orient`` rolls every field by -orient (argmax alignment); a floating one
+    shifts them fractionally (``roll_group_fractional``: peak alignment)."""
     C, G, N = desc_raw.shape
-    d = roll_group(desc_raw, orient)  # every field rolled by -orient
+    if orient.is_floating_point():
+        d = roll_group_fractional(desc_raw, orient)
+    else:
+        d = roll_group(desc_raw, orient)  # every field rolled by -orient
     return F.normalize(d.reshape(C * G, N).t().float(), dim=1)
+
+
+TRAIN_ALIGNMENTS = ("argmax", "peak")
+
+
+def peak_orientation(hist: torch.Tensor) -> torch.Tensor:
+    """[G, N] histograms -> [N] float orientation in [0, G): the argmax bin plus the vertex
+    of the parabola through it and its two circular neighbours (clipped to +-0.5), the
+    torch twin of ``ride_vo.features.ride.peak_orientation``."""
+    G = hist.shape[0]
+    v = hist.detach().to(torch.float64)
+    g = v.argmax(0)
+    left = v.gather(0, ((g - 1) % G).view(1, -1))[0]
+    mid = v.gather(0, g.view(1, -1))[0]
+    right = v.gather(0, ((g + 1) % G).view(1, -1))[0]
+    den = left - 2.0 * mid + right
+    off = torch.where(den < 0, 0.5 * (left - right) / torch.where(den < 0, den, -1.0), 0.0)
+    return torch.remainder(g + off.clamp(-0.5, 0.5), G)
 
 
 def _block_stats(da: torch.Tensor, db: torch.Tensor, inv_temp: float):
@@ -314,6 +338,7 @@ def pair_losses(
     orientation_target: str = "discrete",
     keypoint_target: str = "cycle",
     map_shape: tuple[int, int] | None = None,
+    train_alignment: str = "argmax",
 ) -> dict[str, torch.Tensor]:
     """All three losses for one pair.
 
@@ -324,14 +349,26 @@ def pair_losses(
     ``orientation_target``: "discrete" (the paper) or "continuous" (needs ``rot_frac``).
     ``keypoint_target``: "cycle" (the paper), "confidence", "blend", "peaks" or "maxima"
     (see ``keypoint_labels``; "peaks" and "maxima" need ``map_shape``, A's map (H, W)).
-    Returns {"orientation", "description", "keypoint", "positives" (fraction of correct
+    ``train_alignment``: "argmax" (the paper: whole rolls, B at the correspondences by A's
+    argmax plus the rounded ``rot``) or "peak" (fractional shifts by ``peak_orientation``,
+    B at the correspondences by A's peak orientation plus the exact ``rot_frac``, as
+    inference with ``alignment="peak"`` aligns them). Returns {"orientation", "description", "keypoint", "positives" (fraction of correct
     round trips, whichever target)}.
     """
     G = raw_a.shape[1]
+    if train_alignment not in TRAIN_ALIGNMENTS:
+        raise ValueError(f"train alignment {train_alignment!r} is not one of {TRAIN_ALIGNMENTS}")
     with torch.no_grad():
-        oa = raw_a[0].argmax(0)
-        ob = raw_b[0].argmax(0).clone()
-        ob[ib] = (oa[ia] + rot) % G
+        if train_alignment == "peak" and G > 1:
+            if rot_frac is None:
+                raise ValueError("train alignment 'peak' needs rot_frac")
+            oa = peak_orientation(raw_a[0])
+            ob = peak_orientation(raw_b[0])
+            ob[ib] = torch.remainder(oa[ia] + rot_frac.to(oa.dtype), G)
+        else:
+            oa = raw_a[0].argmax(0)
+            ob = raw_b[0].argmax(0).clone()
+            ob[ib] = (oa[ia] + rot) % G
     da = aligned_descriptors(raw_a, oa)
     db = aligned_descriptors(raw_b, ob)
     l_d, nn_ab, nn_ba, nll = description_loss(da, db, ia, ib, inv_temp, block, per_pair=True)

@@ -76,6 +76,7 @@ class TrainConfig:
     orientation_target: str = "discrete"  # "discrete" (the paper) or "continuous"
     # "cycle" (the paper, SiLK), "confidence", "blend", "peaks", "maxima"
     keypoint_target: str = "cycle"
+    train_alignment: str = "argmax"  # "argmax" (the paper) or "peak" (losses.pair_losses)
     val_every: int = 500
     val_pairs: int = 8
     val_topk: int = 500
@@ -339,6 +340,7 @@ def batch_losses(model, batch: Batch, tc: TrainConfig, autocast) -> dict[str, to
             t = losses.pair_losses(
                 la, lb, ra, rb, ia, ib, rot, tc.inv_temp, tc.block, frac,
                 tc.orientation_target, tc.keypoint_target, tuple(logits.shape[-2:]),
+                getattr(tc, "train_alignment", "argmax"),
             )  # fmt: skip
             for k, v in t.items():
                 terms.setdefault(k, []).append(v)
