@@ -35,9 +35,10 @@ Options:
                           sidecar) as its network name, on `ride-vo eval rotation
                           ../shared/data/scared_d9_640 --frames 101-191 --count 3
                           --angle-step 15` (3 held-out frames x 24 angles, full size, MNN),
-                          with argmax and continuous alignment; prints MMA@3 over all
-                          angles, off-grid (15 deg or more from a multiple of 45) and at
-                          quarter turns, and writes OUT/quick.json (default
+                          with argmax, continuous and peak alignment (one network pass);
+                          prints MMA@3 over all angles, off-grid (15 deg or more
+                          from a multiple of 45) and at quarter turns, and writes
+                          OUT/quick.json (default
                           runs/quick/<checkpoint name>). RIDE_VO_THREADS sets the threads.
   diag CHECKPOINT [CROP]  matching diagnostics of a checkpoint on its training run's
                           validation pairs, with and without group alignment
@@ -69,7 +70,7 @@ if [ "${1:-}" = quick ]; then
        .venv/bin/ride-vo export "$CK" -o "$QOUT/model/$NAME.onnx" >/dev/null || exit 2 ;;
   esac
   RIDE_VO_MODEL_DIR=$QOUT/model .venv/bin/ride-vo eval rotation "$DATA/scared_d9_640" \
-    --frames 101-191 --count 3 --angle-step 15 --features "$NAME" --alignment argmax continuous \
+    --frames 101-191 --count 3 --angle-step 15 --features "$NAME" --alignment argmax continuous peak \
     -q -o "$QOUT/rotation" > "$QOUT/rotation.log" 2>&1 || { tail -3 "$QOUT/rotation.log" >&2; exit 1; }
   exec .venv/bin/python - "$CK" "$QOUT" <<'PY'
 import json, sys
