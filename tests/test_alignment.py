@@ -91,8 +91,11 @@ def test_known_fractional_rotation_is_recovered(shift):
     assert np.abs(a1 - a0).max() > 1e-2
 
 
-def test_continuous_equals_argmax_at_integer_orientations():
-    rng = np.random.default_rng(3)
+@pytest.mark.parametrize("mode,seed", [("continuous", 3), ("peak", 5)])
+def test_fractional_modes_equal_argmax_at_integer_orientations(mode, seed):
+    """Histograms peaked symmetrically at whole bins: continuous and peak alignment give
+    argmax's orientations and descriptors."""
+    rng = np.random.default_rng(seed)
     N, C = 20, 3
     g = np.arange(G)
     peaks = rng.integers(0, G, size=N)
@@ -100,10 +103,10 @@ def test_continuous_equals_argmax_at_integer_orientations():
     fields[:, 0] = 3.0 * np.cos(2 * np.pi * (g[None] - peaks[:, None]) / G)
     raw = fields.reshape(N, C * G).astype(np.float32)
     oa, da = align_sparse(raw, G, "argmax")
-    oc, dc = align_sparse(raw, G, "continuous")
+    om, dm = align_sparse(raw, G, mode)
     assert np.array_equal(oa, peaks)
-    np.testing.assert_allclose(oc, peaks, atol=1e-5)
-    np.testing.assert_allclose(dc, da, atol=1e-5)
+    np.testing.assert_allclose(om, peaks, atol=1e-5)
+    np.testing.assert_allclose(dm, da, atol=1e-5)
 
 
 def test_peak_orientation_is_the_parabola_vertex_and_ignores_other_modes():
@@ -128,20 +131,6 @@ def test_peak_orientation_adds_integer_rolls_exactly():
     for s in (1, 3, 4, 7):
         o_s = peak_orientation(np.roll(h, s, axis=-1))
         np.testing.assert_allclose((o_s - o - s + G / 2) % G - G / 2, 0.0, atol=1e-12)
-
-
-def test_peak_alignment_equals_argmax_at_symmetric_peaks():
-    rng = np.random.default_rng(5)
-    N, C = 20, 3
-    g = np.arange(G)
-    peaks = rng.integers(0, G, size=N)
-    fields = rng.normal(size=(N, C, G))
-    fields[:, 0] = 3.0 * np.cos(2 * np.pi * (g[None] - peaks[:, None]) / G)
-    raw = fields.reshape(N, C * G).astype(np.float32)
-    oa, da = align_sparse(raw, G, "argmax")
-    op, dp = align_sparse(raw, G, "peak")
-    np.testing.assert_allclose(op, peaks, atol=1e-5)
-    np.testing.assert_allclose(dp, da, atol=1e-5)
 
 
 def test_unknown_alignment_is_an_input_error():

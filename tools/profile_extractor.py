@@ -7,13 +7,13 @@ the convolutions' arithmetic rate.
 Runs the graph on a random image of ``--size`` (W x H, the network input: 320x256 is the
 tracker's 320 px SCARED input) with onnxruntime's profiler on, after one warm-up run, and
 prints the mean ms per run of each operator type, and the wall and CPU (process) ms of
-each run. The multiply-accumulates of every
-convolution are read from the float graph of the same network (``<name>.onnx`` beside a
-``.trunk`` or ``.int8`` file, whose weights are plain initialisers): per output pixel
-``C_out * C_in / group * k_h * k_w``; over the runs' CPU time times the convolutions' share
-of the profile that gives the achieved GMAC per CPU second (robust to other jobs taking the
-core), to compare with what the CPU's SIMD can do (int8 without VNNI,
-fp32 FMA). The shared machine's load moves the figures: compare within one run.
+each run. The multiply-accumulates of every convolution are read from the float graph of
+the same network (``<name>.onnx`` beside a ``.trunk`` or ``.int8`` file, whose weights are
+plain initialisers): per output pixel ``C_out * C_in / group * k_h * k_w``; over the runs'
+CPU time times the convolutions' share of the profile that gives the achieved GMAC per CPU
+second (robust to other jobs taking the core), to compare with what the CPU's SIMD can do
+(int8 without VNNI, fp32 FMA). The shared machine's load moves the figures: compare within
+one run.
 """
 
 from __future__ import annotations
@@ -44,20 +44,24 @@ def float_graph(model: Path) -> Path:
     return model
 
 
-def conv_macs_per_pixel(model: Path, names: set[str] | None = None) -> dict[str, int]:
+def conv_macs_per_pixel(model: Path) -> dict[str, int]:
     """Multiply-accumulates per output pixel of each Conv node (stride 1 assumed: the RIDE
     and SiLK trunks keep full resolution), keyed by node name."""
     g = onnx.load(str(model)).graph
     inits = {i.name: list(i.dims) for i in g.initializer}
     out = {}
     for n in g.node:
-        if n.op_type != "Conv" or n.input[1] not in inits:
-            continue
-        if names is not None and n.name not in names:
-            continue
-        c_out, c_in_g, kh, kw = inits[n.input[1]]
-        out[n.name] = c_out * c_in_g * kh * kw
+        if n.op_type == "Conv" and n.input[1] in inits:
+            c_out, c_in_g, kh, kw = inits[n.input[1]]
+            out[n.name] = c_out * c_in_g * kh * kw
     return out
+
+
+def _shown(path: Path) -> str:
+    """A model path as the JSON records it: relative to the repository when inside it."""
+    repo = Path(__file__).resolve().parents[1]
+    p = Path(path).resolve()
+    return str(p.relative_to(repo)) if p.is_relative_to(repo) else str(path)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -102,15 +106,14 @@ def main(argv: list[str] | None = None) -> None:
     for e in events:
         if e.get("cat") == "Node" and e["name"].endswith("_kernel_time") and e["ts"] > warm_end:
             per_op[e["args"].get("op_name", "?")] += e["dur"] / 1e3
-    n_runs = args.runs
-    ms = {op: round(v / n_runs, 2) for op, v in per_op.most_common()}
+    ms = {op: round(v / args.runs, 2) for op, v in per_op.most_common()}
     conv_ms = sum(v for op, v in ms.items() if op in CONV_OPS)
-    macs = sum(conv_macs_per_pixel(float_graph(model)).values()) * w * h
-    if ".trunk" in model.name:  # the trunk holds the backbone and the keypoint head only
-        desc = [k for k in conv_macs_per_pixel(float_graph(model)) if "descriptor_head" in k]
-        macs -= sum(conv_macs_per_pixel(float_graph(model), set(desc)).values()) * w * h
+    per_px = conv_macs_per_pixel(float_graph(model))
+    # the trunk holds the backbone and the keypoint head only, not the descriptor head
+    trunk = ".trunk" in model.name
+    macs = sum(v for k, v in per_px.items() if not (trunk and "descriptor_head" in k)) * w * h
     rep = {
-        "model": str(model),
+        "model": _shown(model),
         "input_wh": [w, h],
         "threads": args.threads,
         "wall_ms": [round(v, 1) for v in wall],

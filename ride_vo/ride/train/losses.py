@@ -352,8 +352,9 @@ def pair_losses(
     ``train_alignment``: "argmax" (the paper: whole rolls, B at the correspondences by A's
     argmax plus the rounded ``rot``) or "peak" (fractional shifts by ``peak_orientation``,
     B at the correspondences by A's peak orientation plus the exact ``rot_frac``, as
-    inference with ``alignment="peak"`` aligns them). Returns {"orientation", "description", "keypoint", "positives" (fraction of correct
-    round trips, whichever target)}.
+    inference with ``alignment="peak"`` aligns them). Returns {"orientation",
+    "description", "keypoint", "positives" (fraction of correct round trips, whichever
+    target)}.
     """
     G = raw_a.shape[1]
     if train_alignment not in TRAIN_ALIGNMENTS:

@@ -340,7 +340,7 @@ def batch_losses(model, batch: Batch, tc: TrainConfig, autocast) -> dict[str, to
             t = losses.pair_losses(
                 la, lb, ra, rb, ia, ib, rot, tc.inv_temp, tc.block, frac,
                 tc.orientation_target, tc.keypoint_target, tuple(logits.shape[-2:]),
-                getattr(tc, "train_alignment", "argmax"),
+                tc.train_alignment,
             )  # fmt: skip
             for k, v in t.items():
                 terms.setdefault(k, []).append(v)
