@@ -51,7 +51,7 @@ Examples:
 
 On the 2-core CPU, beside a training run, ride-t at 640x512 takes about 3-8 s per image
 (by machine and load): the full protocol runs for a few hours per model, the subsets for
-about an hour, the quick protocol for about 10 minutes (both alignment modes share each
+about an hour, the quick protocol for about 10 minutes (the three alignment modes share each
 image's network pass); the full rotation step with both modes took 47 min.
 EOF
 }
