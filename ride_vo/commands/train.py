@@ -48,6 +48,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="start a new run from a shipped checkpoint (e.g. model/ride-t.pt): its weights "
         "and iteration count; Adam's state starts fresh",
     )
+    p.add_argument(
+        "--teacher",
+        metavar="CKPT",
+        default=None,
+        help="knowledge distillation: a trained checkpoint (e.g. model/ride-t.pt) whose score "
+        "logits and descriptor fields on the same crops the network also learns; with "
+        "--init-from a larger checkpoint of the same family the network starts from its "
+        "pruned fields (ride_vo.ride.prune)",
+    )
+    p.add_argument(
+        "--distill-weight",
+        type=float,
+        default=10.0,
+        help="weight of the distillation terms with --teacher (default 10)",
+    )
     p.add_argument("--crop-size", type=int, default=182, help="training crop px (paper 182)")
     p.add_argument("--batch", type=int, default=2, help="pairs per iteration (paper 2)")
     p.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (the peak)")
@@ -178,6 +193,10 @@ def main(args: argparse.Namespace) -> int:
         raise InputError("train: --resume and --init-from exclude each other")
     if args.init_from and not Path(args.init_from).is_file():
         raise InputError(f"train: --init-from: {args.init_from} does not exist")
+    if args.teacher and not Path(args.teacher).is_file():
+        raise InputError(f"train: --teacher: {args.teacher} does not exist")
+    if args.teacher and args.distill_weight <= 0:
+        raise InputError("train: --distill-weight must be positive with --teacher")
     if args.resume and not (out / "last.pt").exists():
         raise InputError(f"train: --resume: {out / 'last.pt'} does not exist")
     if not args.resume and (out / "last.pt").exists():
@@ -237,6 +256,8 @@ def main(args: argparse.Namespace) -> int:
         precision=args.precision,
         threads=args.threads,
         progress=not args.no_progress,
+        teacher=args.teacher or "",
+        distill_weight=args.distill_weight if args.teacher else 0.0,
     )
     try:
         trainer = Trainer(

@@ -64,6 +64,9 @@ CONFIGS: dict[str, RideConfig] = {
     "ride-t": RideConfig("ride-t", (4, 4, 8, 8), 7, 8),
     # SiLK-dagger baseline: plain 3x3 convs, channels as SiLK's VGG-np-4
     "silk": RideConfig("silk", (64, 64, 128, 128), 128, 128, 1, 3, False),
+    # ride-t with 5 fields in the last backbone block and the heads (51 % of ride-t's trunk
+    # MACs): for CPUs without VNNI; initialised by field pruning from ride-t (ride.prune)
+    "ride-n": RideConfig("ride-n", (4, 4, 5, 5), 5, 8),
     # the upright counterpart of ride-t for CPU: ride-t's channels (fields x 8), 64-d
     "silk-t": RideConfig("silk-t", (32, 32, 64, 64), 56, 64, 1, 3, False),
     # a very small network for tests

@@ -386,3 +386,26 @@ def pair_losses(
         "keypoint": l_k,
         "positives": cycle.mean() if cycle.numel() else cycle.sum(),
     }
+
+
+def distill_losses(
+    logits: torch.Tensor, raw: torch.Tensor, t_logits: torch.Tensor, t_raw: torch.Tensor
+) -> dict[str, torch.Tensor]:
+    """Knowledge distillation from a teacher network's outputs on the same images:
+    ``distill_score``, the squared error of the score logits [B,1,H,W] relative to the
+    teacher's mean square (1 is as far as predicting zeros); ``distill_desc``, the mean
+    cosine distance (1 - cos, in [0, 2]) between the two networks' unaligned descriptor
+    fields [B,C,G,H,W] at every pixel, taken as one C*G vector (field 0, the orientation
+    histogram, included; a cyclic shift of the group axis, i.e. the alignment, keeps the
+    cosine, and the descriptors are compared after L2 normalisation). Both networks must
+    have the same border (equal map sizes) and descriptor layout."""
+    if logits.shape != t_logits.shape or raw.shape != t_raw.shape:
+        raise ValueError(
+            f"teacher outputs {tuple(t_logits.shape)}, {tuple(t_raw.shape)} do not match the "
+            f"network's {tuple(logits.shape)}, {tuple(raw.shape)}"
+        )
+    eps = 1e-8
+    score = (logits - t_logits).pow(2).mean() / (t_logits.pow(2).mean() + eps)
+    desc = 1.0 - F.cosine_similarity(raw.flatten(1, 2), t_raw.flatten(1, 2), dim=1, eps=eps)
+    desc = desc.mean()
+    return {"distill_score": score, "distill_desc": desc}

@@ -58,6 +58,7 @@ VAL_FIELDS = [
     "iteration", "elapsed_s", "loss", "orientation", "description", "keypoint", "positives",
     "mma3_rot", "mma5_rot", "matches_rot", "best",
 ]  # fmt: skip
+DISTILL_FIELDS = ["distill_score", "distill_desc"]  # logged when there is a teacher
 
 
 @dataclass
@@ -101,6 +102,10 @@ class TrainConfig:
     precision: str = "auto"  # auto, fp32, bf16 or fp16 (CUDA); see resolve_precision
     threads: int = 0  # torch threads on CPU (0: leave torch's default)
     progress: bool = True
+    # knowledge distillation (losses.distill_losses): a trained ride-vo checkpoint whose
+    # outputs on the same crops the network also learns, with this weight; "" / 0: off
+    teacher: str = ""
+    distill_weight: float = 0.0
 
 
 LR_SCHEDULES = ("constant", "cosine", "linear")
@@ -326,8 +331,11 @@ def split_outputs(logits: torch.Tensor, raw: torch.Tensor, batch: int):
     return out
 
 
-def batch_losses(model, batch: Batch, tc: TrainConfig, autocast) -> dict[str, torch.Tensor]:
-    """Mean over the batch's pairs of each loss term, and the weighted total."""
+def batch_losses(
+    model, batch: Batch, tc: TrainConfig, autocast, teacher=None
+) -> dict[str, torch.Tensor]:
+    """Mean over the batch's pairs of each loss term, and the weighted total; with a
+    ``teacher`` network also the distillation terms (``tc.distill_weight``)."""
     with autocast():
         logits, raw = model(batch.images)
     nb = len(batch.ia)
@@ -346,6 +354,12 @@ def batch_losses(model, batch: Batch, tc: TrainConfig, autocast) -> dict[str, to
                 terms.setdefault(k, []).append(v)
     out = {k: torch.stack(v).mean() for k, v in terms.items()}
     out["loss"] = tc.lambda_o * out["orientation"] + out["description"] + out["keypoint"]
+    if teacher is not None:
+        with torch.no_grad(), torch.autocast(device_type=batch.images.device.type, enabled=False):
+            t_logits, t_raw = teacher(batch.images)
+        d = losses.distill_losses(logits.float(), raw.float(), t_logits, t_raw)
+        out.update(d)
+        out["loss"] = out["loss"] + tc.distill_weight * (d["distill_score"] + d["distill_desc"])
     out["correspondences"] = torch.tensor(float(sum(len(i) for i in batch.ia)) / nb)
     return out
 
@@ -488,6 +502,21 @@ class Trainer:
         if vs and tc.val_pairs > 0 and self.rank == 0:
             self.val_h = validation_pairs(vs, tc.val_pairs, tc.crop, self.border, G, tc.seed)
             self.val_r = rotated_pairs(vs, tc.val_pairs, tc.crop, self.border, G, tc.seed)
+        self.teacher = None
+        if tc.teacher and tc.distill_weight > 0:
+            from ride_vo.ride.export import load_checkpoint
+
+            try:
+                self.teacher = load_checkpoint(tc.teacher).to(self.device).eval()
+            except (OSError, KeyError, RuntimeError, ValueError) as exc:
+                raise ValueError(f"teacher {tc.teacher}: not a ride-vo checkpoint ({exc})") from None
+            for p in self.teacher.parameters():
+                p.requires_grad_(False)
+            if self.teacher.config.border != self.cfg.border:
+                raise ValueError(
+                    f"teacher {tc.teacher}: border {self.teacher.config.border} px != "
+                    f"{self.cfg.name}'s {self.cfg.border} px (their maps must align)"
+                )
         self.iteration = 0
         self.best: tuple[float, float] | None = None  # larger is better (see _score)
         self.elapsed = 0.0
@@ -584,11 +613,20 @@ class Trainer:
         a shipped checkpoint, so they start from zero; the pairs continue where the
         shipped run's iteration count left off."""
         ck = torch.load(path, map_location=self.device, weights_only=False)
+        pruned = None
         if get_config(ck["config"]) != self.cfg:
-            raise ValueError(
-                f"checkpoint {path}: configuration {ck['config']['name']} != {self.cfg.name}"
-            )
-        load_eval_state_dict(self.model, ck["model"])
+            from ride_vo.ride.prune import check_prunable
+
+            try:
+                check_prunable(get_config(ck["config"]), self.cfg)
+            except ValueError as exc:
+                raise ValueError(
+                    f"checkpoint {path}: configuration {ck['config']['name']} != "
+                    f"{self.cfg.name}, and not one to prune from: {exc}"
+                ) from None
+            pruned = self._init_pruned(ck)
+        else:
+            load_eval_state_dict(self.model, ck["model"])
         info = dict(ck.get("info") or {})
         self.iteration = int(info.get("iteration", 0))
         self.elapsed = float(info.get("elapsed_s", 0.0))
@@ -598,13 +636,30 @@ class Trainer:
             history.append({"until_iteration": self.iteration, "data": list(info["data"])})
         self.data_history = history
         self.init_source = {"checkpoint": str(path), "iteration": self.iteration}
+        if pruned is not None:
+            self.init_source["pruned_from"] = ck["config"]["name"]
+            self.init_source["kept_fields"] = pruned
+
+    def _init_pruned(self, ck: dict) -> dict[str, list[int]]:
+        """Initialise this (smaller) network by field pruning from checkpoint ``ck``'s,
+        keeping each layer's most important fields on validation-free training crops
+        (``ride_vo.ride.prune``). Returns the kept fields per group."""
+        from ride_vo.ride.export import model_from_checkpoint_dict
+        from ride_vo.ride.prune import pruned_model
+
+        big = model_from_checkpoint_dict(ck).to(self.device).eval()
+        pairs = self.sampler.pairs(0, 4)  # fixed crops (iteration 0): a deterministic choice
+        images = collate(pairs, self.device).images
+        small, keep = pruned_model(big, self.cfg, images)
+        load_eval_state_dict(self.model, eval_state_dict(small))
+        return {g: [int(i) for i in v] for g, v in keep.items()}
 
     # -- one step
     def step(self) -> dict[str, float]:
         """One optimisation step on iteration ``self.iteration``'s pairs."""
         pairs = self.sampler.pairs(self.iteration, self.tc.batch)
         batch = collate(pairs, self.device)
-        terms = batch_losses(self.net, batch, self.tc, self._autocast)
+        terms = batch_losses(self.net, batch, self.tc, self._autocast, self.teacher)
         lr = learning_rate(self.tc, self.iteration)
         for group in self.opt.param_groups:
             group["lr"] = lr
@@ -626,7 +681,9 @@ class Trainer:
             if self.val_h:
                 acc: dict[str, list[float]] = {}
                 for p in self.val_h:
-                    t = batch_losses(m, collate([p], self.device), self.tc, self._autocast)
+                    t = batch_losses(
+                        m, collate([p], self.device), self.tc, self._autocast, self.teacher
+                    )
                     for k, v in t.items():
                         acc.setdefault(k, []).append(float(v))
                 res = {k: float(np.mean(v)) for k, v in acc.items()}
@@ -635,6 +692,9 @@ class Trainer:
         finally:
             m.train()
         return res
+
+    def _fields(self, fields: list[str]) -> list[str]:
+        return fields + DISTILL_FIELDS if self.teacher is not None else fields
 
     def _score(self, v: dict[str, float]) -> tuple[float, float]:
         mma, loss = v.get("mma3_rot", 0.0), -v.get("loss", 0.0)
@@ -719,7 +779,7 @@ class Trainer:
                 }
                 row.update(iteration=it, elapsed_s=f"{self.elapsed:.1f}",
                            s_per_it=f"{(now - t_log) / max(n_log, 1):.3f}")  # fmt: skip
-                _csv_append(self.out / "train.csv", TRAIN_FIELDS, row)
+                _csv_append(self.out / "train.csv", self._fields(TRAIN_FIELDS), row)
                 acc, t_log, n_log = {}, now, 0
             if tc.snapshot_every and it % tc.snapshot_every == 0:
                 self.save_snapshot()
@@ -733,7 +793,7 @@ class Trainer:
                 self.elapsed += time.monotonic() - t0
                 row = {k: f"{x:.5f}" for k, x in v.items()}
                 row.update(iteration=it, elapsed_s=f"{self.elapsed:.1f}", best=int(is_best))
-                _csv_append(self.out / "val.csv", VAL_FIELDS, row)
+                _csv_append(self.out / "val.csv", self._fields(VAL_FIELDS), row)
                 msg = " ".join(f"{k}={x:.4f}" for k, x in v.items())
                 (bar.write if bar else print)(f"val @{it}: {msg}{' (best)' if is_best else ''}")
                 if is_best:
