@@ -161,3 +161,33 @@ def test_trainer_starts_pruned_from_a_bigger_checkpoint_and_learns_from_its_teac
     t2 = Trainer(TrainConfig(**{**tc.__dict__, "teacher": ""}), src, [], tmp_path / "r3")
     with pytest.raises(ValueError, match="not one to prune from"):
         t2.init_from(ck2)
+
+
+def test_cli_distills_from_a_pruned_start_and_refuses_a_missing_teacher(tmp_path: Path, capsys):
+    import cv2
+
+    from ride_vo.cli import main
+
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    rng = np.random.default_rng(1)
+    for i in range(3):
+        img = cv2.GaussianBlur(rng.random((120, 120)).astype(np.float32), (0, 0), 2.0)
+        img = cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+        cv2.imwrite(str(folder / f"f{i}.png"), img)
+    big = tmp_path / "tiny.pt"
+    save_checkpoint(trained_like("ride-tiny"), big, info={"iteration": 4})
+    # the same configuration as the teacher: no pruning, the distillation terms are logged
+    common = ["train", "--config", "ride-tiny", "--data", str(folder), "--crop-size", "52",
+              "--batch", "1", "--val-every", "0", "--no-progress", "--holdout-every", "0",
+              "--block", "128", "--log-every", "1"]  # fmt: skip
+    assert main(common + ["--out", str(tmp_path / "a"), "--teacher", str(tmp_path / "no.pt")]) == 2
+    assert "--teacher" in capsys.readouterr().err
+    out = tmp_path / "b"
+    rc = main(common + ["--out", str(out), "--iterations", "6", "--init-from", str(big),
+                        "--teacher", str(big)])  # fmt: skip
+    assert rc == 0
+    header = (out / "train.csv").read_text().splitlines()[0].split(",")
+    assert {"distill_score", "distill_desc"} <= set(header)
+    ck = torch.load(out / "last.pt", weights_only=False)
+    assert ck["iteration"] == 6 and ck["train_config"]["teacher"] == str(big)
