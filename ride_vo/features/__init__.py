@@ -8,7 +8,7 @@ Every extractor returns :class:`ride_vo.features.base.Features`: keypoints (N, 2
 in the given image's pixels, scores (N,), descriptors (N, D) float32 L2-normalised or uint8
 binary, orientations (N,) in degrees (NaN where the method has none), image_size (w, h).
 
-Names: ``ride``, ``ride-l``, ``ride-t``, ``ride-n``, ``silk``, ``silk-t`` (learned; need ``<name>.onnx``
+Names: ``ride``, ``ride-l``, ``ride-t``, ``ride-n``, ``ride-p``, ``silk``, ``silk-t`` (learned; need ``<name>.onnx``
 and its JSON sidecar in :func:`model_dir`, written by ``ride-vo train`` + ``ride-vo export``;
 ``ride-t`` and ``silk-t`` ship inside the package, in :func:`packaged_model_dir`) and
 ``sift``, ``orb``, ``akaze`` (OpenCV). Common options: ``max_keypoints`` (default 10000), ``input_size`` (resize the
@@ -39,7 +39,7 @@ import numpy as np
 from ride_vo.errors import InputError, NotAvailableError
 from ride_vo.features.base import Features
 
-LEARNED: tuple[str, ...] = ("ride", "ride-l", "ride-t", "ride-n", "silk", "silk-t")
+LEARNED: tuple[str, ...] = ("ride", "ride-l", "ride-t", "ride-n", "ride-p", "silk", "silk-t")
 CLASSICAL_NAMES: tuple[str, ...] = ("sift", "orb", "akaze")
 NAMES: tuple[str, ...] = LEARNED + CLASSICAL_NAMES
 

@@ -67,6 +67,9 @@ CONFIGS: dict[str, RideConfig] = {
     # ride-t with 5 fields in the last backbone block and the heads (51 % of ride-t's trunk
     # MACs): for CPUs without VNNI; initialised by field pruning from ride-t (ride.prune)
     "ride-n": RideConfig("ride-n", (4, 4, 5, 5), 5, 8),
+    # ride-t with 4 fields everywhere after the first block, heads of 4 (39 % of ride-t's
+    # trunk MACs): the same, one step smaller
+    "ride-p": RideConfig("ride-p", (4, 4, 4, 4), 4, 8),
     # the upright counterpart of ride-t for CPU: ride-t's channels (fields x 8), 64-d
     "silk-t": RideConfig("silk-t", (32, 32, 64, 64), 56, 64, 1, 3, False),
     # a very small network for tests
