@@ -14,6 +14,10 @@ list), best.pt and the logs; commit it to keep the run (git add model/training/C
   bash tools/train.sh ride-t --init-from model/ride-t.pt # new run from the shipped weights
   THREADS=2 bash tools/train.sh ride-t --resume          # torch threads (default 1)
   FOREGROUND=1 bash tools/train.sh ...                   # run in the foreground
+  OUT=model/training/ride-p bash tools/train.sh ride-p --init-from model/ride-t.pt \
+    --teacher model/ride-t.pt --keypoint-target peaks    # a lighter trunk: ride-t's pruned
+                                                         # fields, distilled from ride-t
+                                                         # (resume: --resume for --init-from)
 
 Data: every training source of ../shared/data (or $RIDE_VO_SHARED_DATA): the
 cholecystectomy clip (video and frames), scared_d9_640 frames 1-100 (101-191 are evaluation
