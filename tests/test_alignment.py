@@ -141,11 +141,12 @@ def test_unknown_alignment_is_an_input_error():
 # ---- the shipped network on a real frame ------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def shipped_ride_t():
+@pytest.fixture(scope="module", params=["ride-t", "ride-p"])
+def shipped_ride_t(request):
+    """The shipped equivariant networks: ride-t (the default) and the lighter ride-p."""
     from ride_vo.features import default_model_path
 
-    path = default_model_path("ride-t")
+    path = default_model_path(request.param)
     if not path.is_file():
         pytest.skip(f"{path} is absent")
     return path

@@ -15,6 +15,9 @@ from ride_vo.features import packaged_model_dir
 from ride_vo.features.ride import RideExtractor, sparse_head_split
 
 SHIPPED = packaged_model_dir() / "ride-t.onnx"
+# the shipped equivariant networks: ride-t (the default) and the lighter ride-p
+SHIPPED_RIDE = ["ride-t", "ride-p"]
+MAX_INT8_ERROR = {"ride-t": 0.03, "ride-p": 0.05}  # fused int8 against the exact QDQ graph
 
 
 def _pair(path: Path, **kw):
@@ -32,20 +35,25 @@ def _assert_same(fa, fb, desc_tol=1e-5, deg_tol=1e-3):
     assert np.nanmax(turn, initial=0) <= deg_tol
 
 
-def test_shipped_split_is_current_and_used():
-    trunk = sparse_head_split(SHIPPED)
-    assert trunk is not None and trunk.name == "ride-t.trunk.onnx"
-    ex = RideExtractor(SHIPPED)
+@pytest.mark.parametrize("name", SHIPPED_RIDE)
+def test_shipped_split_is_current_and_used(name):
+    path = packaged_model_dir() / f"{name}.onnx"
+    trunk = sparse_head_split(path)
+    assert trunk is not None and trunk.name == f"{name}.trunk.onnx"
+    ex = RideExtractor(path)
     assert ex.model_path == trunk and ex.head_session is not None
-    assert RideExtractor(SHIPPED, sparse_head=False).model_path == SHIPPED
+    assert RideExtractor(path, sparse_head=False).model_path == path
+    assert RideExtractor(path, precision="int8").model_path.name == f"{name}.int8.trunk.onnx"
 
 
+@pytest.mark.parametrize("name", SHIPPED_RIDE)
 @pytest.mark.parametrize("alignment", ["argmax", "continuous"])
-def test_shipped_split_matches_dense_graph_on_a_real_frame(scared_d9, alignment):
+def test_shipped_split_matches_dense_graph_on_a_real_frame(scared_d9, alignment, name):
     img = cv2.imread(str(sorted((scared_d9 / "left").iterdir())[0]))
     dense, sparse = _pair(
-        SHIPPED, max_keypoints=2000, input_size=320, nms_radius=2, alignment=alignment
-    )
+        packaged_model_dir() / f"{name}.onnx", max_keypoints=2000, input_size=320,
+        nms_radius=2, alignment=alignment,
+    )  # fmt: skip
     fa, fb = dense(img), sparse(img)
     assert len(fa.keypoints) > 500
     # the raw fields, which the split computes (one GEMM instead of the dense conv): equal
@@ -166,7 +174,8 @@ def test_an_older_split_is_not_used_and_is_refused_when_named(tmp_path):
         RideExtractor(tmp_path / "ride-t.trunk.onnx")
 
 
-def test_shipped_int8_trunk_runs_its_integer_kernels_without_saturating(scared_d9):
+@pytest.mark.parametrize("name", SHIPPED_RIDE)
+def test_shipped_int8_trunk_runs_its_integer_kernels_without_saturating(scared_d9, name):
     """onnxruntime's fused int8 convolutions on this CPU give what the QDQ graph means.
 
     Without VNNI (AVX2 only) the uint8 x int8 kernels sum products in 16-bit pairs, which
@@ -175,7 +184,7 @@ def test_shipped_int8_trunk_runs_its_integer_kernels_without_saturating(scared_d
     a few quantisation steps at every pixel and closely on average."""
     import onnxruntime as ort
 
-    path = packaged_model_dir() / "ride-t.int8.trunk.onnx"
+    path = packaged_model_dir() / f"{name}.int8.trunk.onnx"
 
     def session(level):
         so = ort.SessionOptions()
@@ -194,5 +203,9 @@ def test_shipped_int8_trunk_runs_its_integer_kernels_without_saturating(scared_d
         span = float(np.abs(exact).max())
         assert span > 0
         err = np.abs(got - exact) / span
-        assert err.max() < 0.03, err.max()  # a handful of 1/255 steps, nowhere more
+        # a handful of 1/255 steps, nowhere more: ride-t's largest is 4 steps (0.016);
+        # ride-p's 8 (0.033) at 77 of its 2.7 M trunk values, where rounding one step
+        # differently in an early layer grows through the four-field layers after it
+        assert err.max() < MAX_INT8_ERROR[name], err.max()
+        assert np.mean(err > 0.01) < 1e-4, np.mean(err > 0.01)  # saturation: many, not few
         assert err.mean() < 5e-4, err.mean()  # quantisation of fp32 itself: ~1.4e-3

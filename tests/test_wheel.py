@@ -76,7 +76,7 @@ def wheel_env(tmp_path_factory) -> dict[str, Path]:
 
 def test_wheel_carries_the_shipped_models(wheel_env) -> None:
     names = set(zipfile.ZipFile(wheel_env["wheel"]).namelist())
-    for name in ("ride-t", "silk-t"):
+    for name in ("ride-t", "ride-p", "silk-t"):
         assert f"ride_vo/models/{name}.onnx" in names
         assert f"ride_vo/models/{name}.json" in names
     assert not any(n.endswith(".pt") for n in names)  # torch checkpoints stay in model/
