@@ -23,7 +23,8 @@ from ride_vo.matching import match
 
 
 def test_names_and_availability() -> None:
-    assert set(NAMES) == {"ride", "ride-l", "ride-t", "ride-n", "ride-p", "silk", "silk-t", "sift", "orb", "akaze"}
+    learned = {"ride", "ride-l", "ride-t", "ride-n", "ride-p", "silk", "silk-t"}
+    assert set(NAMES) == learned | {"sift", "orb", "akaze"}
     info = {i.name: i for i in available_extractors()}
     assert set(info) == set(NAMES)
     for name in CLASSICAL_NAMES:

@@ -116,7 +116,8 @@ def test_distillation_terms():
     scaled = losses.distill_losses(2 * logits, 3 * raw, logits, raw)
     assert float(scaled["distill_desc"]) == pytest.approx(0.0, abs=1e-6)
     assert float(scaled["distill_score"]) == pytest.approx(1.0, rel=1e-5)
-    assert float(losses.distill_losses(logits, -raw, logits, raw)["distill_desc"]) == pytest.approx(2.0)
+    flipped = losses.distill_losses(logits, -raw, logits, raw)
+    assert float(flipped["distill_desc"]) == pytest.approx(2.0)
     with pytest.raises(ValueError, match="do not match"):
         losses.distill_losses(logits[:, :, :4], raw, logits, raw)
 
@@ -128,7 +129,7 @@ def test_trainer_starts_pruned_from_a_bigger_checkpoint_and_learns_from_its_teac
 
     rng = np.random.default_rng(0)
     texs = []
-    for s in range(3):
+    for _ in range(3):
         img = cv2.GaussianBlur(rng.random((120, 120)).astype(np.float32), (0, 0), 2.0)
         texs.append(cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8))
     from ride_vo.ride.train.data import ImageSource

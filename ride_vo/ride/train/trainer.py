@@ -509,7 +509,9 @@ class Trainer:
             try:
                 self.teacher = load_checkpoint(tc.teacher).to(self.device).eval()
             except (OSError, KeyError, RuntimeError, ValueError) as exc:
-                raise ValueError(f"teacher {tc.teacher}: not a ride-vo checkpoint ({exc})") from None
+                raise ValueError(
+                    f"teacher {tc.teacher}: not a ride-vo checkpoint ({exc})"
+                ) from None
             for p in self.teacher.parameters():
                 p.requires_grad_(False)
             if self.teacher.config.border != self.cfg.border:
