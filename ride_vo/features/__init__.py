@@ -10,7 +10,7 @@ binary, orientations (N,) in degrees (NaN where the method has none), image_size
 
 Names: ``ride``, ``ride-l``, ``ride-t``, ``ride-n``, ``ride-p``, ``silk``, ``silk-t`` (learned; need ``<name>.onnx``
 and its JSON sidecar in :func:`model_dir`, written by ``ride-vo train`` + ``ride-vo export``;
-``ride-t`` and ``silk-t`` ship inside the package, in :func:`packaged_model_dir`) and
+``ride-t``, ``ride-p`` and ``silk-t`` ship inside the package, in :func:`packaged_model_dir`) and
 ``sift``, ``orb``, ``akaze`` (OpenCV). Common options: ``max_keypoints`` (default 10000), ``input_size`` (resize the
 longest side to this many px before extraction; keypoints are still returned in the
 given image's pixels), ``nms_radius``, ``subpixel`` (learned), ``border_margin``, ``score_threshold``, ``threads``.
