@@ -17,6 +17,7 @@ from ride_vo.ride.prune import (  # noqa: E402
     field_importance,
     group_sizes,
     keep_fields,
+    load_pruned,
     prune_state,
     pruned_model,
 )
@@ -25,7 +26,6 @@ from ride_vo.ride.train.trainer import (  # noqa: E402
     TrainConfig,
     Trainer,
     eval_state_dict,
-    load_eval_state_dict,
 )
 
 BIG = {"name": "prune-big", "fields": [1, 1, 3, 3], "head_fields": 3, "desc_fields": 2}
@@ -49,7 +49,7 @@ def test_pruning_to_the_same_configuration_changes_nothing():
     keep = keep_fields(field_importance(big, x), get_config(BIG))
     state = prune_state(eval_state_dict(big), BIG, BIG, keep)
     copy = build_model(BIG)
-    load_eval_state_dict(copy, state)
+    load_pruned(copy, state)
     copy.eval()
     with torch.no_grad():
         (a, da), (b, db) = big(x), copy(x)

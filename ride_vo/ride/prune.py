@@ -138,8 +138,10 @@ def keep_fields(importance: dict[str, np.ndarray], dst: RideConfig) -> dict[str,
 def prune_state(
     state: dict, src: str | RideConfig | dict, dst: str | RideConfig | dict, keep: dict
 ) -> dict:
-    """A state dict of ``dst`` from ``src``'s (``eval_state_dict`` form: coefficients and
-    BatchNorm), keeping the fields ``keep[group]`` of every pruned group."""
+    """The learned state of ``dst`` from ``src``'s (``eval_state_dict`` form: coefficients
+    and BatchNorm statistics), keeping the fields ``keep[group]`` of every pruned group.
+    The BatchNorms' channel-index buffers follow from the layout, not from training: load
+    the result with ``load_pruned``, which takes them from the network it loads into."""
     src, dst = get_config(src), get_config(dst)
     check_prunable(src, dst)
     ss = group_sizes(src)
@@ -161,9 +163,17 @@ def prune_state(
             if key.startswith(layer["bn"] + ".batch_norm_"):
                 leaf = key.rsplit(".", 1)[1]
                 out[key] = v.clone() if leaf == "num_batches_tracked" else v[sel[g]].clone()
-            elif key.startswith(layer["bn"] + ".indices_"):
-                out[key] = v.clone()
     return out
+
+
+def load_pruned(model: torch.nn.Module, state: dict) -> None:
+    """Load a ``prune_state`` result into ``model`` (a network of its configuration), with
+    the BatchNorms' channel-index buffers of ``model``'s own layout."""
+    from ride_vo.ride.train.trainer import load_eval_state_dict
+
+    own = model.state_dict()
+    derived = {k: v.clone() for k, v in own.items() if ".indices_" in k}
+    load_eval_state_dict(model, {**derived, **state})
 
 
 def pruned_model(
@@ -172,16 +182,16 @@ def pruned_model(
     """``dst`` built and initialised from the trained ``model`` by field pruning, keeping
     each layer's most important fields on ``images``. Returns the model (eval mode) and
     the kept fields per group."""
-    from ride_vo.ride.train.trainer import eval_state_dict, load_eval_state_dict
-
-    dst = get_config(dst)
-    keep = keep_fields(field_importance(model, images), dst)
-    state = prune_state(eval_state_dict(model), model.config, dst, keep)
     small = build_model(dst)
-    # the indices buffers of a BatchNorm depend on the number of fields: rebuild them
-    own = small.state_dict()
-    for k in list(state):
-        if ".indices_" in k and k in own:
-            state[k] = own[k].clone()
-    load_eval_state_dict(small, state)
+    keep = prune_into(small, model, images)
     return small.eval(), keep
+
+
+def prune_into(small: torch.nn.Module, model: torch.nn.Module, images: torch.Tensor) -> dict:
+    """Initialise ``small`` from the trained ``model`` by field pruning, keeping each
+    layer's most important fields on ``images``. Returns the kept fields per group."""
+    from ride_vo.ride.train.trainer import eval_state_dict
+
+    keep = keep_fields(field_importance(model, images), small.config)
+    load_pruned(small, prune_state(eval_state_dict(model), model.config, small.config, keep))
+    return keep

@@ -647,13 +647,11 @@ class Trainer:
         keeping each layer's most important fields on validation-free training crops
         (``ride_vo.ride.prune``). Returns the kept fields per group."""
         from ride_vo.ride.export import model_from_checkpoint_dict
-        from ride_vo.ride.prune import pruned_model
+        from ride_vo.ride.prune import prune_into
 
         big = model_from_checkpoint_dict(ck).to(self.device).eval()
         pairs = self.sampler.pairs(0, 4)  # fixed crops (iteration 0): a deterministic choice
-        images = collate(pairs, self.device).images
-        small, keep = pruned_model(big, self.cfg, images)
-        load_eval_state_dict(self.model, eval_state_dict(small))
+        keep = prune_into(self.model, big, collate(pairs, self.device).images)
         return {g: [int(i) for i in v] for g, v in keep.items()}
 
     # -- one step
