@@ -244,6 +244,25 @@ def test_tracker_alignment_setting_reaches_learned_extractors_only():
     assert "alignment" not in extractor_options(TrackerConfig(), "ride-t", 320)  # argmax
 
 
+def test_tracker_alignment_auto_picks_each_networks_measured_best():
+    from ride_vo.errors import InputError
+    from ride_vo.tracking.config import TrackerConfig
+    from ride_vo.tracking.extraction import AUTO_ALIGNMENT, extractor_options, resolve_alignment
+
+    auto = TrackerConfig()
+    assert auto.alignment == "auto"
+    assert resolve_alignment(auto, "ride-p") == "peak" == AUTO_ALIGNMENT["ride-p"]
+    assert extractor_options(auto, "ride-p", 320)["alignment"] == "peak"
+    assert resolve_alignment(auto, "ride-t") == "argmax"
+    assert resolve_alignment(auto, "sift") == ""
+    # an explicit setting wins over auto, for ride-p too
+    argmax = TrackerConfig.from_dict({"alignment": "argmax"})
+    assert resolve_alignment(argmax, "ride-p") == "argmax"
+    assert "alignment" not in extractor_options(argmax, "ride-p", 320)
+    with pytest.raises(InputError, match="alignment 'round'"):
+        resolve_alignment(TrackerConfig.from_dict({"alignment": "round"}), "ride-p")
+
+
 def test_eval_alignment_option_runs_each_learned_method_per_mode():
     import argparse
 

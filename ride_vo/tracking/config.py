@@ -27,8 +27,10 @@ class TrackerConfig:
     subpixel: bool = False
     # learned features: group alignment, argmax (roll by the orientation histogram's argmax)
     # | continuous (fractional shift by its first circular harmonic) | peak (fractional shift by
-    # the argmax refined by a parabola through its neighbours); see docs/RESULTS.md 1a
-    alignment: str = "argmax"
+    # the argmax refined by a parabola through its neighbours), see docs/RESULTS.md 1a; auto:
+    # each network's measured best in the tracker (extraction.AUTO_ALIGNMENT: peak for ride-p,
+    # argmax for the others)
+    alignment: str = "auto"
     matcher: str = "auto"  # mnn | ratio | dual_softmax | auto (learned: mnn, else ratio)
     ratio: float = 0.85
     dual_softmax_threshold: float = 0.5

@@ -84,7 +84,7 @@ def extractor_options(cfg: TrackerConfig, name: str, size: int | None) -> dict[s
             opts["nms_radius"] = int(cfg.nms_radius)
         if cfg.subpixel:
             opts["subpixel"] = True
-        alignment = getattr(cfg, "alignment", "argmax")
+        alignment = resolve_alignment(cfg, name)
         if alignment != "argmax":
             opts["alignment"] = alignment
         prec = resolve_precision(cfg, name)
@@ -104,6 +104,31 @@ def onnx_threads(cfg: TrackerConfig) -> int:
     if threads < 0:
         raise InputError(f"onnx_threads {threads}: must be >= 0 (0: onnxruntime's default)")
     return threads
+
+
+# ``alignment="auto"``: the group alignment each learned network tracks best with. ride-p
+# (the pruned trunk) with peak alignment, over the nine SCARED d9 samples of frames 1-100 at
+# three RANSAC seeds: Sim(3) ATE 0.87x SIFT's against 0.94x with argmax (SE(3) 0.74x against
+# 0.82x); under rotation (quick protocol) MMA@3 0.975 against 0.871; rolled temporal pairs
+# AUC@10 0.730 against 0.724 (docs/benchmarks/tracker.md, "ride-p with peak alignment").
+# ride-t tracks best with argmax (the same benchmark: 0.83x against peak's 0.91x, seed 0).
+AUTO_ALIGNMENT = {"ride-p": "peak"}
+
+
+def resolve_alignment(cfg: TrackerConfig, name: str) -> str:
+    """The group alignment of learned extractor ``name`` ('' for a classical one):
+    ``cfg.alignment``, or with ``auto`` (the default) :data:`AUTO_ALIGNMENT`'s choice, argmax
+    where it has none."""
+    if name not in LEARNED:
+        return ""
+    from ride_vo.features.ride import ALIGNMENTS
+
+    alignment = (getattr(cfg, "alignment", None) or "auto").lower()
+    if alignment == "auto":
+        return AUTO_ALIGNMENT.get(name, "argmax")
+    if alignment not in ALIGNMENTS:
+        raise InputError(f"alignment {alignment!r}: choose from auto, {', '.join(ALIGNMENTS)}")
+    return alignment
 
 
 PRECISIONS = ("auto", "fp32", "int8")

@@ -132,6 +132,7 @@ def build_summary(t: Any, final: bool) -> dict[str, Any]:
             "note": t.feat_note,
             "device": t.device,
             "precision": t.precision or None,
+            "alignment": t.alignment or None,
         },
         "frames_processed": n,
         "frames_posed": len(stamps),

@@ -92,6 +92,7 @@ class Tracker:
         self.feat_name, self.input_size, self.feat_note = extraction.resolve_features(cfg)
         self.device = "cuda" if extraction.use_gpu(cfg.device) else "cpu"
         self.precision = extraction.resolve_precision(cfg, self.feat_name)
+        self.alignment = extraction.resolve_alignment(cfg, self.feat_name)
         opts = extraction.extractor_options(cfg, self.feat_name, self.input_size)
         self.extractor = features.load_extractor(self.feat_name, **opts)
         extraction.quiet_session(self.extractor, cfg)
