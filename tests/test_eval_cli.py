@@ -315,3 +315,41 @@ def test_nms_radius_reaches_the_learned_extractors_only(tmp_path, capsys):
     rc = _run(["rotation", str(p), "--features", "ride-t", "--nms-radius", "-1", "-q"])
     err = capsys.readouterr().err
     assert rc != 0 and "--nms-radius -1" in err and "Traceback" not in err
+
+
+def test_input_scale_keeps_one_content_scale_across_canvas_sizes(tmp_path, capsys):
+    """--input-scale resizes every image by one factor (a rolled copy on its grown canvas
+    keeps the source's scale, where --input-size shrinks it); on the source image it is the
+    same network input as the matching --input-size. Both options at once, or a scale out
+    of range, is a one-line input error."""
+    import argparse
+
+    from ride_vo.commands.eval import _learned_options
+    from ride_vo.eval.methods import expand_methods
+    from ride_vo.features.ride import net_input_size
+
+    assert net_input_size((640, 512), None, 0.5) == (320, 256) == net_input_size((640, 512), 320)
+    assert net_input_size((815, 815), None, 0.5) == (408, 408)  # a 45-degree roll's canvas
+    assert net_input_size((815, 815), 320) == (320, 320)
+
+    def extractor(**opts):
+        args = argparse.Namespace(alignment=["argmax"], nms_radius=2, threads=1, **opts)
+        (m,) = _learned_options(expand_methods(["ride-t"], ["mnn"], False, max_keypoints=200), args)
+        return m.extractor()
+
+    img = cv2.resize(_texture(0), (640, 480))
+    by_scale = extractor(input_size=None, input_scale=0.5)
+    assert by_scale.input_scale == 0.5 and by_scale.input_size is None
+    a, b = by_scale(img), extractor(input_size=320, input_scale=None)(img)
+    assert len(a.keypoints) > 10
+    np.testing.assert_array_equal(a.keypoints, b.keypoints)
+    np.testing.assert_array_equal(a.descriptors, b.descriptors)
+    p = tmp_path / "img.png"
+    cv2.imwrite(str(p), _texture())
+    for bad, what in (
+        (["--input-size", "320", "--input-scale", "0.5"], "give one of the two"),
+        (["--input-scale", "9"], "--input-scale 9"),
+    ):
+        rc = _run(["rotation", str(p), "--features", "ride-t", *bad, "-q"])
+        err = capsys.readouterr().err
+        assert rc != 0 and what in err and "Traceback" not in err

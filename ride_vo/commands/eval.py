@@ -65,6 +65,13 @@ def _methods_args(p: argparse.ArgumentParser, features: list[str], matchers: lis
         "network (default: the image's own size; the tracker's CPU default is 320)",
     )
     p.add_argument(
+        "--input-scale",
+        type=float,
+        help="learned extractors: resize every image by this factor instead (e.g. 0.5 = 320 px "
+        "for 640x512 frames): rolled or rotated copies, whose canvas grows, then keep the "
+        "source's scale, which a fixed --input-size does not",
+    )
+    p.add_argument(
         "--nms-radius",
         type=int,
         help="learned extractors: max-pool NMS radius in network-input px before the top-k "
@@ -236,7 +243,8 @@ def _methods(args):
 
 
 def _learned_options(ms: list, args) -> list:
-    """--alignment, --input-size and --nms-radius on the learned methods (classical ones pass as they are);
+    """--alignment, --input-size or --input-scale, and --nms-radius on the learned methods (classical
+    ones pass as they are);
     one copy of each learned method per alignment mode, the copies sharing a NetworkCache
     (one network pass per image for all the modes)."""
     import dataclasses
@@ -248,6 +256,11 @@ def _learned_options(ms: list, args) -> list:
     size = getattr(args, "input_size", None)
     if size is not None and size < 40:
         raise InputError(f"--input-size {size}: must be at least 40 px")
+    scale = getattr(args, "input_scale", None)
+    if scale is not None and size is not None:
+        raise InputError("--input-size and --input-scale: give one of the two")
+    if scale is not None and not 0.05 <= scale <= 4.0:
+        raise InputError(f"--input-scale {scale}: must be within 0.05-4")
     nms = getattr(args, "nms_radius", None)
     if nms is not None and nms < 0:
         raise InputError(f"--nms-radius {nms}: must be >= 0")
@@ -271,6 +284,8 @@ def _learned_options(ms: list, args) -> list:
                 opts["network_cache"] = cache
             if size is not None:
                 opts["input_size"] = size
+            if scale is not None:
+                opts["input_scale"] = scale
             if nms:
                 opts["nms_radius"] = nms
             if threads is not None:
@@ -289,12 +304,19 @@ def _match_desc(args) -> str:
     t = args.ds_temperature if args.ds_temperature is not None else 0.1
     th = args.ds_threshold if args.ds_threshold is not None else 0.9
     size = getattr(args, "input_size", None)
+    scale = getattr(args, "input_scale", None)
     nms = getattr(args, "nms_radius", None) or 0
+    if size:
+        learned_input = f"input {size} px (longest side)"
+    elif scale:
+        learned_input = f"input scaled by {scale:g}"
+    else:
+        learned_input = "full-size input"
     return (
         f"keypoints: top {args.max_keypoints}"
         f"{f' after NMS radius {nms} (learned)' if nms else ''}; matching: MNN, ratio test {r:g}, "
         f"dual-softmax temperature {t:g} threshold {th:g}; learned: "
-        f"{'input ' + str(size) + ' px (longest side)' if size else 'full-size input'}, "
+        f"{learned_input}, "
         f"alignment {' and '.join(getattr(args, 'alignment', None) or ['argmax'])}"
     )
 

@@ -66,11 +66,16 @@ def read_sidecar(model_path: str | Path) -> dict:
 
 
 def net_input_size(
-    image_size: tuple[int, int], input_size: int | tuple[int, int] | None
+    image_size: tuple[int, int],
+    input_size: int | tuple[int, int] | None,
+    input_scale: float | None = None,
 ) -> tuple[int, int]:
     """(w, h) fed to the network: unchanged for None, longest side = ``input_size`` for an
-    int (aspect kept, rounded), or the given (w, h)."""
+    int (aspect kept, rounded), or the given (w, h); with ``input_scale`` instead, every
+    side times that factor (rounded), whatever the image's size."""
     w, h = image_size
+    if input_scale is not None:
+        return max(1, int(round(w * input_scale))), max(1, int(round(h * input_scale)))
     if input_size is None:
         return w, h
     if isinstance(input_size, (int, np.integer)):
@@ -387,6 +392,8 @@ class RideExtractor:
 
     max_keypoints: top-k (<= 0: all). input_size: None (native), int (longest side in px) or
     (w, h): the image is resized before the network and keypoints are scaled back.
+    input_scale: instead of input_size, resize every image by this factor, so that images of
+    different sizes (e.g. rolled copies on a grown canvas) keep one content scale.
     nms_radius: max-pool NMS radius in network-input px (0 = none, SiLK's default).
     subpixel: refine each keypoint by a parabola through its score neighbours
     (:func:`subpixel_offsets`; off by default, as in SiLK and the paper's evaluation).
@@ -412,6 +419,7 @@ class RideExtractor:
         model_path: str | Path,
         max_keypoints: int = 10000,
         input_size: int | tuple[int, int] | None = None,
+        input_scale: float | None = None,
         nms_radius: int = 0,
         subpixel: bool = False,
         border_margin: int = 0,
@@ -457,7 +465,14 @@ class RideExtractor:
             self.head_session = make_session(head, 1, providers)
             self.head_kernel = int(self.meta.get("head_kernel", 5))
         self.max_keypoints = int(max_keypoints)
+        if input_scale is not None:
+            if input_size is not None:
+                raise InputError("input_size and input_scale: give one of the two")
+            if not 0.05 <= float(input_scale) <= 4.0:
+                raise InputError(f"input_scale {input_scale}: must be within 0.05-4")
+            input_scale = float(input_scale)
         self.input_size = input_size
+        self.input_scale = input_scale
         self.nms_radius = int(nms_radius)
         self.subpixel = bool(subpixel)
         self.border_margin = int(border_margin)
@@ -476,7 +491,7 @@ class RideExtractor:
     def __repr__(self) -> str:
         return (
             f"RideExtractor({str(self.model_path)!r}, max_keypoints={self.max_keypoints}, "
-            f"input_size={self.input_size}, nms_radius={self.nms_radius}, "
+            f"input_size={self.input_size}, input_scale={self.input_scale}, nms_radius={self.nms_radius}, "
             f"alignment={self.alignment!r})"
         )
 
@@ -492,7 +507,7 @@ class RideExtractor:
         if img.ndim != 2:
             raise InputError(f"image of shape {np.shape(image)}: expected H x W or H x W x 3")
         h, w = img.shape
-        nw, nh = net_input_size((w, h), self.input_size)
+        nw, nh = net_input_size((w, h), self.input_size, self.input_scale)
         if nw <= 2 * self.border or nh <= 2 * self.border:
             raise InputError(
                 f"image {w}x{h} (network input {nw}x{nh}) is too small for {self.name}: "
@@ -531,7 +546,7 @@ class RideExtractor:
     def _cache_key(self, image: np.ndarray) -> tuple:
         img = np.ascontiguousarray(image)
         digest = hashlib.blake2b(img.data, digest_size=16).digest()
-        settings = (str(self.model_path), self.precision, repr(self.input_size),
+        settings = (str(self.model_path), self.precision, repr(self.input_size), self.input_scale,
                     self.max_keypoints, self.nms_radius, self.border_margin, self.score_threshold)  # fmt: skip
         return settings + (img.shape, img.dtype.str, digest)
 
