@@ -111,7 +111,8 @@ def onnx_threads(cfg: TrackerConfig) -> int:
 # three RANSAC seeds: Sim(3) ATE 0.87x SIFT's against 0.94x with argmax (SE(3) 0.74x against
 # 0.82x); under rotation (quick protocol) MMA@3 0.975 against 0.871; rolled temporal pairs
 # AUC@10 0.730 against 0.724 (docs/benchmarks/tracker.md, "ride-p with peak alignment").
-# ride-t tracks best with argmax (the same benchmark: 0.83x against peak's 0.91x, seed 0).
+# ride-t tracks a little better with argmax in Sim(3) (the same 27 runs: 0.87x against peak's
+# 0.89x; SE(3) 0.83x against 0.79x).
 AUTO_ALIGNMENT = {"ride-p": "peak"}
 
 
