@@ -251,6 +251,7 @@ def _learned_options(ms: list, args) -> list:
 
     from ride_vo.errors import InputError
     from ride_vo.features import LEARNED
+    from ride_vo.features.ride import INPUT_SCALES
 
     modes = list(dict.fromkeys(getattr(args, "alignment", None) or ["argmax"]))
     size = getattr(args, "input_size", None)
@@ -259,8 +260,9 @@ def _learned_options(ms: list, args) -> list:
     scale = getattr(args, "input_scale", None)
     if scale is not None and size is not None:
         raise InputError("--input-size and --input-scale: give one of the two")
-    if scale is not None and not 0.05 <= scale <= 4.0:
-        raise InputError(f"--input-scale {scale}: must be within 0.05-4")
+    lo, hi = INPUT_SCALES
+    if scale is not None and not lo <= scale <= hi:
+        raise InputError(f"--input-scale {scale}: must be within {lo:g}-{hi:g}")
     nms = getattr(args, "nms_radius", None)
     if nms is not None and nms < 0:
         raise InputError(f"--nms-radius {nms}: must be >= 0")

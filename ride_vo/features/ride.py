@@ -166,6 +166,7 @@ def subpixel_offsets(
 
 
 ALIGNMENTS = ("argmax", "continuous", "peak")
+INPUT_SCALES = (0.05, 4.0)  # the range ``input_scale`` accepts
 
 
 def continuous_orientation(hist: np.ndarray, softmax: bool = False) -> np.ndarray:
@@ -468,8 +469,9 @@ class RideExtractor:
         if input_scale is not None:
             if input_size is not None:
                 raise InputError("input_size and input_scale: give one of the two")
-            if not 0.05 <= float(input_scale) <= 4.0:
-                raise InputError(f"input_scale {input_scale}: must be within 0.05-4")
+            lo, hi = INPUT_SCALES
+            if not lo <= float(input_scale) <= hi:
+                raise InputError(f"input_scale {input_scale}: must be within {lo:g}-{hi:g}")
             input_scale = float(input_scale)
         self.input_size = input_size
         self.input_scale = input_scale
