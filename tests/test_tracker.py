@@ -356,11 +356,19 @@ def test_auto_features_follow_the_machine(tmp_path, monkeypatch):
     assert tr.resolve_features(TrackerConfig())[:2] == ("sift", None)
     (tmp_path / "ride-t.onnx").write_bytes(b"")
     (tmp_path / "ride.onnx").write_bytes(b"")
-    assert tr.resolve_features(TrackerConfig())[:2] == ("ride-t", 320)  # CPU: reduced size
+    assert tr.resolve_features(TrackerConfig())[:2] == ("ride-t", 320)  # no ride-p: ride-t
+    (tmp_path / "ride-p.onnx").write_bytes(b"")
+    assert tr.resolve_features(TrackerConfig())[:2] == ("ride-p", 320)  # CPU: the light trunk
+    # a size the user sets (or the native one) is ride-t's: ride-p is measured at 320 px
     assert tr.resolve_features(TrackerConfig(input_size=480))[:2] == ("ride-t", 480)
     assert tr.resolve_features(TrackerConfig(input_size=0))[:2] == ("ride-t", None)  # native
-    # the report's note says the size that is used
-    assert tr.resolve_features(TrackerConfig())[2].endswith("at 320 px input on the CPU")
+    assert tr.resolve_features(TrackerConfig(features="ride-p", input_size=0))[:2] == (
+        "ride-p",
+        None,
+    )
+    # the report's note says the network and size that are used
+    note = tr.resolve_features(TrackerConfig())[2]
+    assert note.startswith("auto: ride-p") and note.endswith("at 320 px input on the CPU")
     assert tr.resolve_features(preset("native"))[2].endswith("at full size on the CPU")
     monkeypatch.setattr(extraction, "_onnx_gpu", lambda: True)
     assert tr.resolve_features(TrackerConfig())[:2] == ("ride", None)  # GPU: full size

@@ -1,5 +1,5 @@
 """A wheel built from the repository carries the shipped models: installed into a fresh
-environment, ``ride-vo run`` tracks with ride-t by default.
+environment, ``ride-vo run`` tracks with ride-p (on the CPU) by default.
 
 Nothing is downloaded: the wheel is built with this environment's setuptools
 (``--no-build-isolation --no-index``), the fresh venv (``--without-pip``) reaches the
@@ -103,7 +103,7 @@ def test_installed_package_finds_its_models(wheel_env) -> None:
     assert Path(default) == other / "ride-t.onnx" and not avail["ride-t"]
 
 
-def test_installed_ride_vo_run_uses_ride_t_by_default(wheel_env) -> None:
+def test_installed_ride_vo_run_uses_ride_p_by_default(wheel_env) -> None:
     tmp, env = wheel_env["tmp"], wheel_env["env"]
     seq, _ = make_sequence(tmp / "seq", n_frames=3)
     out = tmp / "run"
@@ -112,7 +112,9 @@ def test_installed_ride_vo_run_uses_ride_t_by_default(wheel_env) -> None:
     assert "Traceback" not in r.stderr
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "finished"
-    assert s["features"]["requested"] == "auto" and s["features"]["name"] == "ride-t"
+    # auto on the CPU: the lighter ride-p at 320 px, with its int8 copy and peak alignment
+    assert s["features"]["requested"] == "auto" and s["features"]["name"] == "ride-p"
     models = wheel_env["site"] / "ride_vo" / "models"
-    assert str(models / "ride-t.onnx") in s["features"]["note"]
+    assert str(models / "ride-p.onnx") in s["features"]["note"]
+    assert s["features"]["alignment"] == "peak"
     assert s["frames_posed"] == 3

@@ -14,7 +14,7 @@ class TrackerConfig:
     """Every setting of the tracker, with defaults (see :data:`PRESETS`)."""
 
     # features
-    features: str = "auto"  # auto: ride-t if model/ride-t.onnx exists, else sift
+    features: str = "auto"  # auto: ride-p on the CPU, ride on a GPU (extraction.resolve_features)
     max_keypoints: int = 2000
     input_size: int | None = None  # extractor's longest side; None: auto (320 learned), 0: native
     # learned features only: max-pool NMS radius in network-input px (0: none). Measured with

@@ -46,26 +46,48 @@ def providers_for(gpu: bool) -> list[str]:
     return ["CUDAExecutionProvider", "CPUExecutionProvider"] if gpu else ["CPUExecutionProvider"]
 
 
+# ``features="auto"`` on the CPU at the reduced input size picks ride-p (the pruned trunk,
+# 39 % of ride-t's trunk MACs) with its auto (peak) alignment: over the nine SCARED d9
+# samples of frames 1-100 at three RANSAC seeds its Sim(3) ATE is 0.87x SIFT's, level with
+# ride-t's 0.87x, and its SE(3) ATE 0.74x against 0.83x; under rotation (quick protocol)
+# MMA@3 0.975 against ride-t's 0.966 (argmax); rolled temporal pairs at the tracker's scale
+# AUC@10 0.623 against 0.585; and 1.8x ride-t's frame rate on a 2-core AVX2 CPU
+# (docs/benchmarks/tracker.md, "The CPU default network"). At an explicit or native size
+# ride-t stays: at full size ride-t leads on the rolled pairs (0.769 against 0.730), and
+# ride-p at 400 px tracks worse than at 320 (0.96x against 0.88x SIFT's Sim(3) ATE).
+CPU_AUTO_SIZE = 320
+CPU_AUTO_FEATURES = ("ride-p", "ride-t")  # the first whose model is found
+GPU_AUTO_FEATURES = ("ride", "ride-t")
+
+
 def resolve_features(cfg: TrackerConfig) -> tuple[str, int | None, str]:
-    """(extractor name, input size, note) for ``cfg.features`` ('auto' picks the default)."""
+    """(extractor name, input size, note) for ``cfg.features`` ('auto' picks the default).
+
+    ``auto``: on a GPU ``ride`` at full size (else ride-t); on the CPU ``ride-p`` at
+    :data:`CPU_AUTO_SIZE` px (else ride-t), or ride-t when ``input_size`` is set (0: the
+    native size); sift where no learned model is found."""
     from ride_vo.features import default_model_path
 
     name = cfg.features.lower()
     note = ""
     gpu = use_gpu(getattr(cfg, "device", "auto"))
     if name == "auto":
-        if gpu and default_model_path("ride").is_file():
-            name = "ride"
-            note = f"auto: ride ({default_model_path('ride')})"
-        elif default_model_path("ride-t").is_file():
-            name = "ride-t"
-            note = f"auto: ride-t ({default_model_path('ride-t')})"
+        if gpu:
+            candidates = GPU_AUTO_FEATURES
+        elif cfg.input_size is None:
+            candidates = CPU_AUTO_FEATURES
+        else:
+            candidates = ("ride-t",)
+        found = [c for c in candidates if default_model_path(c).is_file()]
+        if found:
+            name = found[0]
+            note = f"auto: {name} ({default_model_path(name)})"
         else:
             name = "sift"
-            note = f"auto: {default_model_path('ride-t')} not found, fell back to sift"
+            note = f"auto: {default_model_path(candidates[-1])} not found, fell back to sift"
     size = cfg.input_size
     if size is None and name in LEARNED and not gpu:
-        size = 320  # ride-t at 320 px: ~1.8 s/frame on the 2-core CPU (400 px: ~3.6 s)
+        size = CPU_AUTO_SIZE  # 320 px: ride-t ~0.45 s of CPU a frame on AVX2 int8, ride-p ~0.2 s
     if size == 0:  # asked for the native size
         size = None
     if name in LEARNED and note.startswith("auto: "):
