@@ -218,14 +218,15 @@ def render(path: Path, out: Path, frame: int | None = None) -> Path:
     axp.set_ylabel("count")
     axt = fig.add_subplot(gs[2, 1])
     for ent, r in sorted(rows.items()):
-        if ent.startswith("/plots/time_ms/"):
+        # "overlap" is not a stage: minus the intake time hidden behind tracking (prefetch)
+        if ent.startswith("/plots/time_ms/") and not ent.endswith("/overlap"):
             axt.plot(
                 [f for f, _ in r],
                 [d["Scalars:scalars"][0] for _, d in r],
                 lw=1,
                 label=ent.rsplit("/", 1)[-1],
             )
-    axt.set_ylabel("ms")
+    axt.set_ylabel("ms per stage")
     axt.set_xlabel("frame")
     axt.legend(loc="upper right", fontsize=7, ncol=4)
     fig.suptitle(f"{path} (rendered from the .rrd with matplotlib)", fontsize=9)

@@ -24,7 +24,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--out", help="output folder (default: runs/<sequence-name>/)")
     p.add_argument(
         "--features",
-        help="extractor: ride-t, ride, ride-l, silk, silk-t, sift, orb, akaze (default: auto)",
+        help="extractor: ride-p, ride-t, ride, ride-l, silk, silk-t, sift, orb, akaze (default: "
+        "auto = ride-p at 320 px on the CPU, ride-t at a set or native size, ride on a GPU)",
     )
     p.add_argument(
         "--frames",
