@@ -143,7 +143,7 @@ def test_unknown_alignment_is_an_input_error():
 
 @pytest.fixture(scope="module", params=["ride-t", "ride-p"])
 def shipped_ride_t(request):
-    """The shipped equivariant networks: ride-t (the default) and the lighter ride-p."""
+    """The shipped equivariant networks: ride-t and the lighter ride-p (the CPU default)."""
     from ride_vo.features import default_model_path
 
     path = default_model_path(request.param)

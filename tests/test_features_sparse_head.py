@@ -15,7 +15,7 @@ from ride_vo.features import packaged_model_dir
 from ride_vo.features.ride import RideExtractor, sparse_head_split
 
 SHIPPED = packaged_model_dir() / "ride-t.onnx"
-# the shipped equivariant networks: ride-t (the default) and the lighter ride-p
+# the shipped equivariant networks: ride-t and the lighter ride-p (the CPU default)
 SHIPPED_RIDE = ["ride-t", "ride-p"]
 MAX_INT8_ERROR = {"ride-t": 0.03, "ride-p": 0.05}  # fused int8 against the exact QDQ graph
 
