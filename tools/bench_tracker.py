@@ -276,7 +276,8 @@ def main(argv: list[str] | None = None) -> int:
         "--features",
         nargs="+",
         default=None,
-        help="default: sift orb (+ ride-t if the shipped ride-t.onnx is found, see ride_vo.features.model_dir)",
+        help="default: sift orb (+ ride-p and ride-t where their shipped models are found, see "
+        "ride_vo.features.model_dir)",
     )
     p.add_argument("--synth", nargs="*", default=list(SYNTH), help="synthetic kinds (none: skip)")
     p.add_argument("--frames", type=int, default=60, help="frames per synthetic sequence")
@@ -332,7 +333,7 @@ def main(argv: list[str] | None = None) -> int:
     from ride_vo.features import default_model_path
 
     feats = args.features or (
-        ["sift", "orb"] + (["ride-t"] if default_model_path("ride-t").is_file() else [])
+        ["sift", "orb"] + [n for n in ("ride-p", "ride-t") if default_model_path(n).is_file()]
     )
     work = Path(args.work)
     rows = []
