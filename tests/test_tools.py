@@ -159,6 +159,7 @@ def test_pool_merges_earlier_runs_and_refuses_duplicates(bench, tmp_path, capsys
     [
         ("bench_tracker", ["--help"]),
         ("bench_extractor", ["--help"]),
+        ("profile_pose", ["--help"]),
         ("swap_detector", ["--help"]),
         ("eval_diag", ["--help"]),
         ("val_checkpoints", ["--help"]),
@@ -174,6 +175,28 @@ def test_python_entry_points_have_help(name, argv, capsys):
         _load(name).main(argv)
     assert e.value.code == 0
     assert "usage:" in capsys.readouterr().out
+
+
+def test_profile_pose_times_every_pose_call_and_restores_the_estimators(tmp_path, capsys):
+    from tracker_scene import make_sequence
+
+    from ride_vo import geometry
+
+    root, _ = make_sequence(tmp_path / "seq", n_frames=4)
+    out = tmp_path / "pose.json"
+    real = geometry.essential_pose, geometry.pnp_pose
+    assert (
+        _load("profile_pose").main(
+            [str(root), "--frames", "0:4", "--features", "orb", "--json", str(out)]
+        )
+        == 0
+    )
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row["features"] == "orb" and row["calls"] == 3  # every frame after the first
+    assert row["essential_cpu_ms_median"] > 0 and row["pnp_cpu_ms_median"] > 0
+    assert (geometry.essential_pose, geometry.pnp_pose) == real
+    assert "| orb | 3 |" in capsys.readouterr().out
+    assert _load("profile_pose").main([str(tmp_path / "nothing")]) == 2
 
 
 @pytest.mark.parametrize("script", ["eval.sh", "train.sh", "train_gpu.sh", "ship.sh"])
