@@ -359,7 +359,8 @@ def test_auto_features_follow_the_machine(tmp_path, monkeypatch):
     assert tr.resolve_features(TrackerConfig())[:2] == ("ride-t", 320)  # no ride-p: ride-t
     (tmp_path / "ride-p.onnx").write_bytes(b"")
     assert tr.resolve_features(TrackerConfig())[:2] == ("ride-p", 320)  # CPU: the light trunk
-    # a size the user sets (or the native one) is ride-t's: ride-p is measured at 320 px
+    # ride-p is measured at 320 px: that size set explicitly keeps it, any other is ride-t's
+    assert tr.resolve_features(TrackerConfig(input_size=320))[:2] == ("ride-p", 320)
     assert tr.resolve_features(TrackerConfig(input_size=480))[:2] == ("ride-t", 480)
     assert tr.resolve_features(TrackerConfig(input_size=0))[:2] == ("ride-t", None)  # native
     assert tr.resolve_features(TrackerConfig(features="ride-p", input_size=0))[:2] == (

@@ -25,7 +25,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--features",
         help="extractor: ride-p, ride-t, ride, ride-l, silk, silk-t, sift, orb, akaze (default: "
-        "auto = ride-p at 320 px on the CPU, ride-t at a set or native size, ride on a GPU)",
+        "auto = ride-p at 320 px on the CPU, ride-t at other sizes, ride on a GPU)",
     )
     p.add_argument(
         "--frames",

@@ -52,7 +52,7 @@ def providers_for(gpu: bool) -> list[str]:
 # ride-t's 0.87x, and its SE(3) ATE 0.74x against 0.83x; under rotation (quick protocol)
 # MMA@3 0.975 against ride-t's 0.966 (argmax); rolled temporal pairs at the tracker's scale
 # AUC@10 0.623 against 0.585; and 1.8x ride-t's frame rate on a 2-core AVX2 CPU
-# (docs/benchmarks/tracker.md, "The CPU default network"). At an explicit or native size
+# (docs/benchmarks/tracker.md, "The CPU default network"). At any other size (or native)
 # ride-t stays: at full size ride-t leads on the rolled pairs (0.769 against 0.730), and
 # ride-p at 400 px tracks worse than at 320 (0.96x against 0.88x SIFT's Sim(3) ATE).
 CPU_AUTO_SIZE = 320
@@ -64,8 +64,9 @@ def resolve_features(cfg: TrackerConfig) -> tuple[str, int | None, str]:
     """(extractor name, input size, note) for ``cfg.features`` ('auto' picks the default).
 
     ``auto``: on a GPU ``ride`` at full size (else ride-t); on the CPU ``ride-p`` at
-    :data:`CPU_AUTO_SIZE` px (else ride-t), or ride-t when ``input_size`` is set (0: the
-    native size); sift where no learned model is found."""
+    :data:`CPU_AUTO_SIZE` px (the default size, or that size set; else ride-t), and ride-t
+    at any other ``input_size`` (0: the native size); sift where no learned model is
+    found."""
     from ride_vo.features import default_model_path
 
     name = cfg.features.lower()
@@ -74,7 +75,7 @@ def resolve_features(cfg: TrackerConfig) -> tuple[str, int | None, str]:
     if name == "auto":
         if gpu:
             candidates = GPU_AUTO_FEATURES
-        elif cfg.input_size is None:
+        elif cfg.input_size in (None, CPU_AUTO_SIZE):
             candidates = CPU_AUTO_FEATURES
         else:
             candidates = ("ride-t",)
