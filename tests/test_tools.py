@@ -1,5 +1,5 @@
 """Scripts in tools/: bench_tracker's pooled RIDE / SIFT ATE ratio (issue 6's target is
-stated in it), figures.py's merge of several `eval rotation` runs, and every entry point's
+stated in it), figures.py's merge of several `eval rotation` runs and its drawing of a run.rrd, and every entry point's
 --help."""
 
 from __future__ import annotations
@@ -85,6 +85,36 @@ def test_figures_rotation_merges_runs(tmp_path):
     bad.write_text(json.dumps({"experiment": "pose", "results": {}}))
     with pytest.raises(SystemExit, match="not a results.json"):
         tool.load_rotation_results(bad)
+
+
+def test_figures_rrd_draws_a_run_recording_without_the_overlap_credit(tmp_path, monkeypatch):
+    import cv2
+    from tracker_scene import make_sequence
+
+    from ride_vo.datasets import open_sequence
+    from ride_vo.tracker import track
+    from ride_vo.tracking.config import TrackerConfig
+
+    root, _ = make_sequence(tmp_path / "seq", n_frames=4)
+    track(open_sequence(root), TrackerConfig(features="orb", record=True), tmp_path / "run")
+    tool = _load("figures")
+    rows = tool.load(tmp_path / "run" / "run.rrd")
+    assert any(e.endswith("/overlap") for e in rows)  # prefetching logs the credit ...
+    import matplotlib.axes
+
+    labels: list[str] = []
+    real_plot = matplotlib.axes.Axes.plot
+
+    def spy(self, *a, **k):
+        labels.append(k.get("label", ""))
+        return real_plot(self, *a, **k)
+
+    monkeypatch.setattr(matplotlib.axes.Axes, "plot", spy)
+    out = tool.render(tmp_path / "run" / "run.rrd", tmp_path / "fig.png")
+    img = cv2.imread(str(out))
+    assert img is not None and img.shape[0] > 500 and img.shape[1] > 1000
+    assert "features" in labels and "pose" in labels
+    assert "overlap" not in labels  # ... which is not a stage, so it is not drawn as one
 
 
 def test_figures_runs_joins_folders_in_iteration_order(tmp_path):
