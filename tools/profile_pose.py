@@ -34,22 +34,20 @@ def profile(sequence: str, features: str, frames: str) -> dict:
     matches: list[int] = []
     real_e, real_p = geo.essential_pose, geo.pnp_pose
 
-    def timed_e(*a, **k):
-        t = time.thread_time()
-        try:
-            return real_e(*a, **k)
-        finally:
-            calls["essential"].append((time.thread_time() - t) * 1e3)
-            matches.append(len(a[0]))
+    def timed(fn, times: list[float], sizes: list[int] | None = None):
+        def call(*a, **k):
+            t = time.thread_time()
+            try:
+                return fn(*a, **k)
+            finally:
+                times.append((time.thread_time() - t) * 1e3)
+                if sizes is not None:
+                    sizes.append(len(a[0]))
 
-    def timed_p(*a, **k):
-        t = time.thread_time()
-        try:
-            return real_p(*a, **k)
-        finally:
-            calls["pnp"].append((time.thread_time() - t) * 1e3)
+        return call
 
-    geo.essential_pose, geo.pnp_pose = timed_e, timed_p
+    geo.essential_pose = timed(real_e, calls["essential"], matches)
+    geo.pnp_pose = timed(real_p, calls["pnp"])
     try:
         seq = open_sequence(sequence)
         cfg = TrackerConfig(features=features, record=False, prefetch_frames=0)

@@ -251,18 +251,15 @@ def _learned_options(ms: list, args) -> list:
 
     from ride_vo.errors import InputError
     from ride_vo.features import LEARNED
-    from ride_vo.features.ride import INPUT_SCALES
+    from ride_vo.features.ride import check_input_scale
 
     modes = list(dict.fromkeys(getattr(args, "alignment", None) or ["argmax"]))
     size = getattr(args, "input_size", None)
     if size is not None and size < 40:
         raise InputError(f"--input-size {size}: must be at least 40 px")
-    scale = getattr(args, "input_scale", None)
-    if scale is not None and size is not None:
-        raise InputError("--input-size and --input-scale: give one of the two")
-    lo, hi = INPUT_SCALES
-    if scale is not None and not lo <= scale <= hi:
-        raise InputError(f"--input-scale {scale}: must be within {lo:g}-{hi:g}")
+    scale = check_input_scale(
+        getattr(args, "input_scale", None), size, ("--input-size", "--input-scale")
+    )
     nms = getattr(args, "nms_radius", None)
     if nms is not None and nms < 0:
         raise InputError(f"--nms-radius {nms}: must be >= 0")

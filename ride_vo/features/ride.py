@@ -169,6 +169,25 @@ ALIGNMENTS = ("argmax", "continuous", "peak")
 INPUT_SCALES = (0.05, 4.0)  # the range ``input_scale`` accepts
 
 
+def check_input_scale(
+    input_scale: float | None,
+    input_size: object = None,
+    names: tuple[str, str] = ("input_size", "input_scale"),
+) -> float | None:
+    """``input_scale`` as a float (None stays None); an InputError when ``input_size`` is
+    given too or the scale is outside :data:`INPUT_SCALES`. ``names``: how the two settings
+    are called in the messages (e.g. the CLI's flags)."""
+    if input_scale is None:
+        return None
+    size_name, scale_name = names
+    if input_size is not None:
+        raise InputError(f"{size_name} and {scale_name}: give one of the two")
+    lo, hi = INPUT_SCALES
+    if not lo <= float(input_scale) <= hi:
+        raise InputError(f"{scale_name} {input_scale}: must be within {lo:g}-{hi:g}")
+    return float(input_scale)
+
+
 def continuous_orientation(hist: np.ndarray, softmax: bool = False) -> np.ndarray:
     """Continuous orientation, in group units in [0, G), of orientation histograms.
 
@@ -466,15 +485,8 @@ class RideExtractor:
             self.head_session = make_session(head, 1, providers)
             self.head_kernel = int(self.meta.get("head_kernel", 5))
         self.max_keypoints = int(max_keypoints)
-        if input_scale is not None:
-            if input_size is not None:
-                raise InputError("input_size and input_scale: give one of the two")
-            lo, hi = INPUT_SCALES
-            if not lo <= float(input_scale) <= hi:
-                raise InputError(f"input_scale {input_scale}: must be within {lo:g}-{hi:g}")
-            input_scale = float(input_scale)
         self.input_size = input_size
-        self.input_scale = input_scale
+        self.input_scale = check_input_scale(input_scale, input_size)
         self.nms_radius = int(nms_radius)
         self.subpixel = bool(subpixel)
         self.border_margin = int(border_margin)
