@@ -43,6 +43,9 @@ class WindowConfig:
     prior_rot_sigma_rad: float = 1e-4
     prior_trans_sigma_mm: float = 1e-3
     max_iterations: int = 15
+    # Levenberg-Marquardt stops when an iteration lowers the error by less than this share
+    # (GTSAM's default: 1e-5; the last iterations move poses by micrometres)
+    relative_error_tol: float = 1e-3
     min_depth_mm: float = 1.0
 
 
@@ -312,6 +315,7 @@ def refine_window(
             graph.add(gtsam.PriorFactorPose3(key, pose3[i], weak))
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(cfg.max_iterations)
+    params.setRelativeErrorTol(cfg.relative_error_tol)
     params.setVerbosityLM("SILENT")
     try:
         opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)

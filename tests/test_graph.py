@@ -64,6 +64,34 @@ def test_window_recovers_perturbed_pose_and_reduces_error():
     assert (1, 0) in res.outliers
 
 
+def test_window_relative_error_tolerance_stops_earlier_at_the_same_solution():
+    truth, points, obs = _problem()
+    start = dict(truth)
+    start[2] = truth[2].copy()
+    start[2][:3, 3] += [0.8, -0.5, 0.6]
+    rng = np.random.default_rng(3)
+    noisy_pts = {j: p + rng.normal(0, 0.3, 3) for j, p in points.items()}
+    runs = {
+        tol: refine_window(
+            K,
+            B,
+            start,
+            noisy_pts,
+            obs,
+            fixed=[0],
+            cfg=WindowConfig(max_iterations=30, relative_error_tol=tol),
+        )
+        for tol in (1e-5, 1e-3, 0.5)
+    }
+    tight, default, loose = runs[1e-5], runs[1e-3], runs[0.5]
+    assert WindowConfig().relative_error_tol == 1e-3
+    assert tight.ok and default.ok and loose.ok
+    assert loose.iterations < default.iterations <= tight.iterations
+    # the default's solution is the tight one's to well below the pixel noise
+    assert default.error_after_px == pytest.approx(tight.error_after_px, rel=1e-3)
+    assert np.abs(default.poses[2][:3, 3] - tight.poses[2][:3, 3]).max() < 0.01  # mm
+
+
 def test_window_without_observations_returns_input():
     truth, points, _ = _problem()
     res = refine_window(K, B, truth, points, [])
@@ -138,6 +166,7 @@ def _reference_refine(K, baseline_mm, poses, points, observations, fixed, cfg):
             graph.add(gtsam.PriorFactorPose3(gtsam.symbol("x", i), gtsam.Pose3(poses[i]), weak))
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(cfg.max_iterations)
+    params.setRelativeErrorTol(cfg.relative_error_tol)
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
     result = opt.optimize()
     new_poses = {i: result.atPose3(gtsam.symbol("x", i)).matrix() for i in poses}

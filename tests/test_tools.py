@@ -190,6 +190,7 @@ def test_pool_merges_earlier_runs_and_refuses_duplicates(bench, tmp_path, capsys
         ("bench_tracker", ["--help"]),
         ("bench_extractor", ["--help"]),
         ("profile_pose", ["--help"]),
+        ("profile_gil", ["--help"]),
         ("swap_detector", ["--help"]),
         ("eval_diag", ["--help"]),
         ("val_checkpoints", ["--help"]),
@@ -227,6 +228,53 @@ def test_profile_pose_times_every_pose_call_and_restores_the_estimators(tmp_path
     assert (geometry.essential_pose, geometry.pnp_pose) == real
     assert "| orb | 3 |" in capsys.readouterr().out
     assert _load("profile_pose").main([str(tmp_path / "nothing")]) == 2
+
+
+def test_profile_gil_replays_every_stage_and_restores_the_functions(tmp_path, capsys):
+    import gtsam
+    from tracker_scene import make_sequence
+
+    from ride_vo import geometry, graph, matching, stereo_depth
+
+    root, _ = make_sequence(tmp_path / "seq", n_frames=12, step_mm=3.0)
+    out = tmp_path / "gil.json"
+    real = (
+        matching.match,
+        geometry.essential_pose,
+        geometry.pnp_pose,
+        stereo_depth.keypoint_depth_sgbm,
+        graph.refine_window,
+        gtsam.LevenbergMarquardtOptimizer,
+    )
+    argv = [str(root), "--frames", "0:12", "--calls", "2", "--rounds", "1", "--json", str(out)]
+    assert _load("profile_gil").main(argv) == 0
+    rows = {r["stage"]: r for r in json.loads(out.read_text())["rows"]}
+    assert list(rows) == [
+        "extraction",
+        "matching",
+        "essential",
+        "pnp",
+        "depth",
+        "refine",
+        "refine: LM optimize",
+    ]
+    # every stage ran in these frames (keyframes need depth and refinement) and was
+    # replayed: two calls kept, each timed alone and beside the main loop
+    for r in rows.values():
+        assert r["calls"] == 2, r
+        assert r["serial_ms_per_call"] > 0 and r["threaded_ms_per_call"] > 0
+        assert r["main_pace"] >= 0
+    assert (
+        matching.match,
+        geometry.essential_pose,
+        geometry.pnp_pose,
+        stereo_depth.keypoint_depth_sgbm,
+        graph.refine_window,
+        gtsam.LevenbergMarquardtOptimizer,
+    ) == real
+    assert "| refine: LM optimize | 2 |" in capsys.readouterr().out
+    assert _load("profile_gil").main([str(tmp_path / "nothing")]) == 2
+    assert _load("profile_gil").main([str(root), "--calls", "0"]) == 2
 
 
 @pytest.mark.parametrize("script", ["eval.sh", "train.sh", "train_gpu.sh", "ship.sh"])

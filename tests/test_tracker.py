@@ -419,3 +419,28 @@ def test_keyframes_beyond_recovery_drop_their_descriptors(tmp_path):
     for k in kfs[-keep:]:
         assert not k.retired and len(k.features.descriptors) == len(k.features.keypoints)
     assert res.summary["frames_posed"] == 10
+
+
+def test_window_tolerance_reaches_the_refinement_and_its_iterations_are_reported(
+    tmp_path, monkeypatch
+):
+    import ride_vo.graph as graph
+
+    root, _ = make_sequence(tmp_path / "seq", n_frames=12, step_mm=3.0)
+    seen: list[float] = []
+    real = graph.refine_window
+
+    def spy(*a, **k):
+        seen.append(k["cfg"].relative_error_tol)
+        return real(*a, **k)
+
+    monkeypatch.setattr(graph, "refine_window", spy)
+    runs = {}
+    for tol in (1e-3, 0.5):
+        cfg = TrackerConfig(features="orb", record=False, ba_relative_error_tol=tol)
+        runs[tol] = track(open_sequence(root), cfg, tmp_path / f"o{tol}").summary["refinement"]
+    assert TrackerConfig().ba_relative_error_tol == 1e-3
+    assert set(seen) == {1e-3, 0.5}
+    default, loose = runs[1e-3], runs[0.5]
+    assert default["windows"] >= 2 and default["windows"] == loose["windows"]
+    assert 1 <= loose["mean_iterations"] < default["mean_iterations"] <= 10

@@ -83,6 +83,10 @@ class TrackerConfig:
     refine: bool = True
     window_keyframes: int = 8
     ba_iterations: int = 10
+    # the window's Levenberg-Marquardt stops when an iteration lowers the error by less
+    # than this share. 1e-3 (GTSAM's default: 1e-5) saves a third of its iterations at the
+    # same ATE over the nine SCARED samples (docs/benchmarks/tracker.md)
+    ba_relative_error_tol: float = 1e-3
     ba_max_landmarks: int = 800
     ba_update_points: bool = False  # True: keyframe 3D points for PnP follow the refined landmarks
     pixel_sigma: float = 1.0

@@ -276,6 +276,7 @@ class Map:
                 pixel_sigma=cfg.pixel_sigma,
                 right_sigma=cfg.stereo_sigma,
                 max_iterations=cfg.ba_iterations,
+                relative_error_tol=cfg.ba_relative_error_tol,
             ),
         )
         if res.ok:
@@ -293,6 +294,7 @@ class Map:
                 "keyframe": win[-1].id,
                 "before_px": res.error_before_px,
                 "after_px": res.error_after_px,
+                "iterations": res.iterations,
                 "ok": res.ok,
             }
         )

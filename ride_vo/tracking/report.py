@@ -166,6 +166,7 @@ def build_summary(t: Any, final: bool) -> dict[str, Any]:
             "windows": len(ba),
             "mean_error_before_px": float(np.mean([b["before_px"] for b in ba])) if ba else None,
             "mean_error_after_px": float(np.mean([b["after_px"] for b in ba])) if ba else None,
+            "mean_iterations": float(np.mean([b["iterations"] for b in ba])) if ba else None,
         },
         "map_points": len(mp.landmarks),
         "recording_error": t.recording_error,
