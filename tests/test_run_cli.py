@@ -48,3 +48,9 @@ def test_run_cli_bad_input_is_one_line_error(tmp_path, capsys):
     root, _ = make_sequence(tmp_path / "s2", n_frames=2)
     rc = main(["run", str(root), "--config", str(bad), "-o", str(tmp_path / "o2")])
     assert rc == 2 and "cannot parse config" in capsys.readouterr().err
+    # a setting of the wrong type: one line naming it, exit 2, nothing tracked or written
+    bad.write_text('{"max_keypoints": "lots"}')
+    rc = main(["run", str(root), "--config", str(bad), "-o", str(tmp_path / "o3")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "max_keypoints must be int, not 'lots'" in err and "Traceback" not in err
+    assert not (tmp_path / "o3").exists()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import replace
 
 import numpy as np
@@ -133,6 +134,22 @@ def test_config_presets_files_and_frame_ranges(tmp_path):
     f.write_text(json.dumps({"no_such_key": 1}))
     with pytest.raises(InputError, match="no_such_key"):
         load_config(f)
+    # values of the wrong type are named before the run starts, not met mid-run
+    for bad, why in [
+        ({"ba_iterations": "ten"}, "ba_iterations must be int, not 'ten'"),
+        ({"max_keypoints": 2.5}, "max_keypoints must be int"),
+        ({"record": 1}, "record must be bool"),
+        ({"input_size": "320"}, "input_size must be int or null"),
+        ({"ratio": True}, "ratio must be float"),
+        ({"features": 3}, "features must be str"),
+    ]:
+        f.write_text(json.dumps(bad))
+        with pytest.raises(InputError, match=re.escape(why)):
+            load_config(f)
+    # an int where a float is expected is taken as that float; null where None is allowed
+    c = TrackerConfig.from_dict({"ba_relative_error_tol": 1, "input_size": None})
+    assert c.ba_relative_error_tol == 1.0 and isinstance(c.ba_relative_error_tol, float)
+    assert c.input_size is None
     assert parse_frames("2:5", 10) == range(2, 5)
     assert parse_frames(":3", 10) == range(0, 3)
     assert parse_frames(None, 4) == range(4)

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
-from typing import Any
+from types import UnionType
+from typing import Any, Union, get_args, get_origin, get_type_hints
 
 from ride_vo.errors import InputError
 
@@ -118,13 +119,32 @@ class TrackerConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], base: TrackerConfig | None = None) -> TrackerConfig:
-        """Override ``base`` (default: defaults) with a dict; unknown keys are an InputError."""
+        """Override ``base`` (default: defaults) with a dict; unknown keys and values of the
+        wrong type are an InputError (an int is taken where a float is expected)."""
         base = base or cls()
         names = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:
             raise InputError(f"tracker config: unknown key(s) {', '.join(unknown)}")
-        return replace(base, **d)
+        hints = get_type_hints(cls)
+        return replace(base, **{k: checked_value(k, v, hints[k]) for k, v in d.items()})
+
+
+def checked_value(key: str, value: Any, hint: Any) -> Any:
+    """``value`` as the setting ``key`` of type ``hint`` (int, float, bool, str, or one of
+    them or None) takes it; an InputError that names the key and the types otherwise."""
+    allowed = get_args(hint) if get_origin(hint) in (Union, UnionType) else (hint,)
+    for t in allowed:
+        if t is type(None) and value is None:
+            return None
+        if t is float and isinstance(value, int | float) and not isinstance(value, bool):
+            return float(value)
+        if t is int and isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if t in (bool, str) and isinstance(value, t):
+            return value
+    want = " or ".join("null" if t is type(None) else t.__name__ for t in allowed)
+    raise InputError(f"tracker config: {key} must be {want}, not {value!r}")
 
 
 PRESETS: dict[str, dict[str, Any]] = {
