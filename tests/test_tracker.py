@@ -120,6 +120,10 @@ def test_lost_tracking_starts_a_new_segment(tmp_path):
     assert s["frames_posed"] == 6  # nothing solved was dropped
 
 
+def _tiny(tmp_path):
+    return make_sequence(tmp_path / "tiny", n_frames=2)[0]
+
+
 def test_config_presets_files_and_frame_ranges(tmp_path):
     assert set(PRESETS) >= {"default", "fast", "accurate", "native"}
     assert preset("fast").refine is False
@@ -146,6 +150,23 @@ def test_config_presets_files_and_frame_ranges(tmp_path):
         f.write_text(json.dumps(bad))
         with pytest.raises(InputError, match=re.escape(why)):
             load_config(f)
+    # and values out of range or choices, all of them in one message
+    for bad, why in [
+        ({"record_every": 0}, "record_every 0 must be at least 1"),
+        ({"ransac_threshold_px": -1}, "ransac_threshold_px -1.0 must be positive"),
+        ({"matcher": "foo"}, "matcher 'foo': choose from auto, mnn, ratio, dual_softmax"),
+        ({"ratio": 0, "depth": "foo"}, "sgbm, sparse; ratio 0.0 must be in (0, 1]"),
+        ({"max_depth_mm": 10}, "max_depth_mm 10.0 must exceed min_depth_mm"),
+        ({"sgbm_block_size": 4}, "sgbm_block_size 4 must be odd"),
+    ]:
+        with pytest.raises(InputError, match=re.escape(why)):
+            TrackerConfig.from_dict(bad)
+    for name in PRESETS:
+        preset(name).check()
+    # a config built in Python is checked when the tracker starts, before any output
+    with pytest.raises(InputError, match="window_keyframes 0 must be at least 1"):
+        track(open_sequence(_tiny(tmp_path)), TrackerConfig(window_keyframes=0), tmp_path / "o")
+    assert not (tmp_path / "o").exists()
     # an int where a float is expected is taken as that float; null where None is allowed
     c = TrackerConfig.from_dict({"ba_relative_error_tol": 1, "input_size": None})
     assert c.ba_relative_error_tol == 1.0 and isinstance(c.ba_relative_error_tol, float)

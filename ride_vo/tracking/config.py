@@ -127,7 +127,65 @@ class TrackerConfig:
         if unknown:
             raise InputError(f"tracker config: unknown key(s) {', '.join(unknown)}")
         hints = get_type_hints(cls)
-        return replace(base, **{k: checked_value(k, v, hints[k]) for k, v in d.items()})
+        cfg = replace(base, **{k: checked_value(k, v, hints[k]) for k, v in d.items()})
+        cfg.check()
+        return cfg
+
+    def check(self) -> None:
+        """InputError naming every setting outside its range or choices (the tracker calls
+        this before it reads a frame)."""
+        bad = [f"{k} {why}" for k, why in setting_problems(self)]
+        if bad:
+            raise InputError("tracker config: " + "; ".join(bad))
+
+
+# settings with a fixed set of values (the others with choices are checked where the
+# features, alignment, precision and device are resolved)
+CHOICES: dict[str, tuple[str, ...]] = {
+    "matcher": ("auto", "mnn", "ratio", "dual_softmax"),
+    "depth": ("auto", "dataset", "sgbm", "sparse"),
+    "sgbm_lr_check": ("internal", "mirror"),
+}
+AT_LEAST_1 = (
+    "ransac_max_iters", "pnp_max_iters", "kf_max_frames", "min_inliers",
+    "min_keyframe_points", "window_keyframes", "ba_iterations", "ba_max_landmarks",
+    "record_every", "write_every", "sgbm_block_size",
+)  # fmt: skip
+AT_LEAST_0 = (
+    "max_keypoints", "nms_radius", "guided_cell_px", "pnp_lo_iterations", "pnp_retry_iters", "ransac_seed",
+    "recover_keyframes", "prefetch_frames", "onnx_threads", "ba_relative_error_tol",
+    "check_max_rotation_deg", "kf_max_rotation_deg", "kf_max_translation_ratio",
+)  # fmt: skip
+POSITIVE = (
+    "ransac_threshold_px", "pnp_threshold_px", "min_depth_mm", "pixel_sigma", "stereo_sigma",
+)  # fmt: skip
+FRACTION = ("ratio", "kf_inlier_ratio")  # (0, 1]
+UNIT = ("dual_softmax_threshold", "check_min_support")  # [0, 1]
+
+
+def setting_problems(cfg: TrackerConfig) -> list[tuple[str, str]]:
+    """(setting, why) for each value of ``cfg`` outside its range or choices."""
+    out: list[tuple[str, str]] = []
+    for k, choices in CHOICES.items():
+        if getattr(cfg, k) not in choices:
+            out.append((k, f"{getattr(cfg, k)!r}: choose from {', '.join(choices)}"))
+    for names, ok, rule in (
+        (AT_LEAST_1, lambda v: v >= 1, "must be at least 1"),
+        (AT_LEAST_0, lambda v: v >= 0, "must be at least 0"),
+        (POSITIVE, lambda v: v > 0, "must be positive"),
+        (FRACTION, lambda v: 0 < v <= 1, "must be in (0, 1]"),
+        (UNIT, lambda v: 0 <= v <= 1, "must be in [0, 1]"),
+    ):
+        out += [(k, f"{getattr(cfg, k)!r} {rule}") for k in names if not ok(getattr(cfg, k))]
+    if not 0 < cfg.ransac_confidence < 1:
+        out.append(("ransac_confidence", f"{cfg.ransac_confidence!r} must be in (0, 1)"))
+    if cfg.max_depth_mm <= cfg.min_depth_mm:
+        out.append(("max_depth_mm", f"{cfg.max_depth_mm!r} must exceed min_depth_mm"))
+    if cfg.input_size is not None and cfg.input_size < 0:
+        out.append(("input_size", f"{cfg.input_size!r} must be null (auto), 0 (native) or a size"))
+    if cfg.sgbm_block_size % 2 == 0:
+        out.append(("sgbm_block_size", f"{cfg.sgbm_block_size!r} must be odd"))
+    return out
 
 
 def checked_value(key: str, value: Any, hint: Any) -> Any:

@@ -72,6 +72,7 @@ class Tracker:
         from ride_vo import features
 
         t0 = time.perf_counter()
+        cfg.check()  # a setting out of range is an InputError before any frame is read
         self.seq = sequence
         self.cfg = cfg
         self.out = Path(out_dir)
