@@ -54,6 +54,14 @@ def test_ratios_vs_sift_without_sift(bench):
     assert bench.ratios_vs_sift([_row("a", "orb", 0.1, 0.2)]) == {}
 
 
+def test_bench_tracker_refuses_a_bad_setting_before_any_run(bench, tmp_path, capsys):
+    argv = ["--features", "orb", "--synth", "gentle", "--scared", "", "--work", str(tmp_path)]
+    assert bench.main([*argv, "--set", "record_every=0"]) == 2
+    assert "record_every 0 must be at least 1" in capsys.readouterr().err
+    assert bench.main([*argv, "--set", 'matcher="foo"']) == 2
+    assert not any(tmp_path.iterdir())  # no sequence written, nothing run
+
+
 def _rotation_json(path: Path, results: dict) -> Path:
     path.write_text(json.dumps({"experiment": "rotation", "results": results}))
     return path

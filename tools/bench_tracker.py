@@ -327,6 +327,15 @@ def main(argv: list[str] | None = None) -> int:
         return pool(args.pool, Path(args.json or Path(args.work) / "tracker.json"), argv)
     logging.basicConfig(level=logging.WARNING)
     settings = parse_settings(args.set)
+    from ride_vo.errors import InputError
+    from ride_vo.tracker import TrackerConfig
+    from ride_vo.tracker import preset as get_preset
+
+    try:  # a bad setting or preset fails here, before any run, with the tracker's message
+        TrackerConfig.from_dict(settings, base=get_preset(args.preset))
+    except InputError as e:
+        print(f"bench_tracker: {e}", file=sys.stderr)
+        return 2
     if args.model_dir:
         os.environ["RIDE_VO_MODEL_DIR"] = str(Path(args.model_dir).resolve())
 
