@@ -33,6 +33,22 @@ def test_run_cli_quiet_and_config(tmp_path, capsys):
     assert capsys.readouterr().out == ""
     s = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert s["config"]["refine"] is False and s["features"]["name"] == "orb"
+    # --set over the config file (VALUE as JSON, else a string); the config's other
+    # settings and the preset it names stay
+    argv = ["run", str(root), "-o", str(tmp_path / "o2"), "--config", str(cfg), "-q"]
+    rc = main([*argv, "--set", "matcher=ratio", "ba_iterations=3", "write_every=2"])
+    assert rc == 0
+    s = json.loads((tmp_path / "o2" / "summary.json").read_text())["config"]
+    assert (s["matcher"], s["ba_iterations"], s["write_every"]) == ("ratio", 3, 2)
+    assert s["refine"] is False and s["record"] is False
+    for bad, why in [
+        ("ba_iterations", "--set 'ba_iterations': expected KEY=VALUE"),
+        ("record_every=0", "record_every 0 must be at least 1"),
+        ("no_such=1", "unknown key(s) no_such"),
+    ]:
+        assert main([*argv, "--set", bad]) == 2
+        err = capsys.readouterr().err
+        assert why in err and "Traceback" not in err, err
 
 
 def test_run_cli_bad_input_is_one_line_error(tmp_path, capsys):

@@ -147,18 +147,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _settings(items: list[str]) -> dict:
-    from ride_vo.errors import InputError
+    from ride_vo.tracking.config import parse_settings
 
-    out = {}
-    for it in items:
-        k, sep, v = it.partition("=")
-        if not sep:
-            raise InputError(f"bench run: --set {it!r}: expected KEY=VALUE")
-        try:
-            out[k] = json.loads(v)
-        except json.JSONDecodeError:
-            out[k] = v
-    return out
+    return parse_settings(items, flag="bench run: --set")
 
 
 def bench_one(

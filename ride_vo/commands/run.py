@@ -33,6 +33,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--config", help="JSON/YAML file of tracker settings (may name a 'preset')")
     p.add_argument(
+        "--set",
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        help="tracker settings over the config or preset, VALUE as JSON or else a string, e.g. "
+        "--set matcher=ratio ba_iterations=20 (names: ride_vo.tracking.TrackerConfig)",
+    )
+    p.add_argument(
         "--preset",
         help="named preset: default, fast, accurate, native (learned features at full size)",
     )
@@ -178,6 +186,7 @@ def main(args: argparse.Namespace) -> int:
     from ride_vo import outputs
     from ride_vo.datasets import detect_format, open_sequence
     from ride_vo.tracker import TrackerConfig, load_config, parse_frames, preset, track
+    from ride_vo.tracking.config import parse_settings
 
     if args.quiet:
         logging.getLogger().setLevel(logging.WARNING)
@@ -194,6 +203,8 @@ def main(args: argparse.Namespace) -> int:
         if args.config
         else (preset(args.preset) if args.preset else TrackerConfig())
     )
+    if getattr(args, "set", None):
+        cfg = TrackerConfig.from_dict(parse_settings(args.set), base=cfg)
     if args.features:
         cfg.features = args.features
     if args.no_record:

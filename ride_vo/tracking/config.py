@@ -256,6 +256,23 @@ def load_config(path: str | Path) -> TrackerConfig:
     return TrackerConfig.from_dict(d, base)
 
 
+def parse_settings(items: list[str], flag: str = "--set") -> dict[str, Any]:
+    """``KEY=VALUE`` strings -> TrackerConfig overrides, VALUE read as JSON, else as a
+    string (``matcher=ratio``, ``ba_iterations=20``, ``record=false``)."""
+    import json
+
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise InputError(f"{flag} {item!r}: expected KEY=VALUE")
+        try:
+            out[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key.strip()] = value
+    return out
+
+
 def parse_frames(spec: str | None, n: int) -> range:
     """'START:END[:STEP]' (0-based, END exclusive, either may be empty) -> range over [0, n).
 
