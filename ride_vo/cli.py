@@ -108,6 +108,11 @@ def main(argv: list[str] | None = None) -> int:
     except RideVOError as exc:
         print(f"ride-vo {args.command}: error: {exc}", file=sys.stderr)
         return exc.exit_code
+    except OSError as exc:  # a path that cannot be read or written: one line, not a traceback
+        logging.getLogger("ride_vo").debug("%s", exc, exc_info=True)
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"ride-vo {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt as exc:
         if isinstance(exc, Terminated):
             print(f"ride-vo {args.command}: terminated (SIGTERM)", file=sys.stderr)

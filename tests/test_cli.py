@@ -26,3 +26,19 @@ def test_help_does_not_import_torch():
     code = "import sys; from ride_vo.cli import build_parser; build_parser(); print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_an_unwritable_output_path_is_one_line_not_a_traceback(tmp_path, capsys):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    rc = main(["synth", str(blocker / "seq"), "--frames", "2"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert f"ride-vo synth: error: {blocker / 'seq'}" in err and "Traceback" not in err
+
+
+def test_bench_extract_names_an_unknown_network(tmp_path, capsys):
+    (tmp_path / "frames").mkdir()
+    rc = main(["bench", "extract", "--frames", str(tmp_path / "frames"), "--configs", "nosuch"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "unknown network configuration(s) nosuch; choose from" in err

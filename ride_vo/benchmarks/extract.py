@@ -453,6 +453,14 @@ def run_benchmark(
     if not frames.is_dir():
         raise InputError(f"frames folder {frames}: not found (pass --frames)")
     configs = [c.strip() for c in args.configs.split(",") if c.strip()]
+    from ride_vo.ride.network import CONFIGS
+
+    unknown = [c for c in configs if c not in CONFIGS]
+    if unknown or not configs:
+        raise InputError(
+            f"--configs {args.configs!r}: unknown network configuration(s) "
+            f"{', '.join(unknown) or '(none given)'}; choose from {', '.join(sorted(CONFIGS))}"
+        )
     sizes = [_size(s) for s in args.sizes.split(",")]
     reps = max(1, args.reps)
     base = read_frame(frames, 101)
