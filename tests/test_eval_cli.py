@@ -235,6 +235,14 @@ def test_eval_bad_input_is_one_line_error(tmp_path, capsys):
         ]
     )
     assert rc != 0
+    capsys.readouterr()
+    for bad, why in [
+        (["--count", "0"], "--count 0: need at least 1"),
+        (["--angle-step", "0"], "--angle-step 0.0: must be positive"),
+    ]:
+        rc = _run(["rotation", str(tmp_path), *bad, "--features", "sift", "-q"])
+        err = capsys.readouterr().err
+        assert rc == 2 and why in err and "Traceback" not in err, err
 
 
 def test_method_lists_and_missing_model_message(tmp_path, monkeypatch, capsys):

@@ -356,9 +356,11 @@ def _rotation(args, out: Path) -> str:
     from ride_vo.eval.report import md_table, plot_rotation_curve
     from ride_vo.eval.rotation import rotation_benchmark
 
-    images = _rotation_images(args)
+    if args.count < 1:
+        raise InputError(f"--count {args.count}: need at least 1 frame")
     if args.angle_step <= 0:
         raise InputError(f"--angle-step {args.angle_step}: must be positive")
+    images = _rotation_images(args)
     angles = list(np.arange(0.0, 360.0 - 1e-9, args.angle_step))
     methods = _methods(args)
     with _bar(len(methods) * len(images) * len(angles), args.quiet, "rotation") as bar:
