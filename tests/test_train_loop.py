@@ -201,6 +201,10 @@ def test_cli_train_and_resume(tmp_path: Path):
               "--holdout-every", "0", "--block", "128", "--log-every", "1"]  # fmt: skip
     assert main(common + ["--iterations", "2"]) == 0
     assert main(common + ["--iterations", "2"]) == 2  # refuses to overwrite without --resume
+    # counts out of range are one line before anything starts (batch 0 was a traceback)
+    for bad in (["--batch", "0"], ["--checkpoint-every", "0"], ["--iterations", "-1"]):
+        assert main([*common, "--iterations", "2", *bad, "--out", str(tmp_path / "x")]) == 2
+        assert not (tmp_path / "x").exists()
     assert main(common + ["--iterations", "3", "--resume"]) == 0
     ck = torch.load(out / "last.pt", weights_only=False)
     assert ck["iteration"] == 3

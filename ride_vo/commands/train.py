@@ -186,6 +186,16 @@ def main(args: argparse.Namespace) -> int:
         cfg = get_config(args.config)
     except ValueError as exc:
         raise InputError(f"train: --config: {exc}") from None
+    for flag, value, low in (
+        ("--batch", args.batch, 1),
+        ("--val-every", args.val_every, 0),  # 0: no validation
+        ("--checkpoint-every", args.checkpoint_every, 1),
+        ("--val-pairs", args.val_pairs, 0),
+        ("--iterations", args.iterations, 0),
+        ("--threads", args.threads, 0),
+    ):
+        if value < low:
+            raise InputError(f"train: {flag} {value}: must be at least {low}")
     if args.crop_size <= 2 * cfg.border + 2:
         raise InputError(f"train: --crop-size {args.crop_size} is not above 2 x {cfg.border} px")
     out = Path(args.out if args.out else f"model/training/{cfg.name}")
