@@ -104,8 +104,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "-o",
         "--output",
         type=Path,
-        default=REPO / "docs/benchmarks/extract.json",
-        help="JSON output",
+        default=Path("runs/bench_extract.json"),
+        help="JSON output (default runs/bench_extract.json; docs/benchmarks/extract.json is "
+        "written only when named, so a trial run cannot overwrite it)",
     )
     p.add_argument(
         "--markdown", type=Path, default=None, help="also write the table as Markdown here"
