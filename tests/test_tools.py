@@ -246,14 +246,18 @@ def test_profile_gil_replays_every_stage_and_restores_the_functions(tmp_path, ca
 
     root, _ = make_sequence(tmp_path / "seq", n_frames=12, step_mm=3.0)
     out = tmp_path / "gil.json"
-    real = (
-        matching.match,
-        geometry.essential_pose,
-        geometry.pnp_pose,
-        stereo_depth.keypoint_depth_sgbm,
-        graph.refine_window,
-        gtsam.LevenbergMarquardtOptimizer,
-    )
+
+    def patched():  # the functions profile_gil wraps while it records
+        return (
+            matching.match,
+            geometry.essential_pose,
+            geometry.pnp_pose,
+            stereo_depth.keypoint_depth_sgbm,
+            graph.refine_window,
+            gtsam.LevenbergMarquardtOptimizer,
+        )
+
+    real = patched()
     argv = [str(root), "--frames", "0:12", "--calls", "2", "--rounds", "1", "--json", str(out)]
     assert _load("profile_gil").main(argv) == 0
     rows = {r["stage"]: r for r in json.loads(out.read_text())["rows"]}
@@ -272,14 +276,7 @@ def test_profile_gil_replays_every_stage_and_restores_the_functions(tmp_path, ca
         assert r["calls"] == 2, r
         assert r["serial_ms_per_call"] > 0 and r["threaded_ms_per_call"] > 0
         assert r["main_pace"] >= 0
-    assert (
-        matching.match,
-        geometry.essential_pose,
-        geometry.pnp_pose,
-        stereo_depth.keypoint_depth_sgbm,
-        graph.refine_window,
-        gtsam.LevenbergMarquardtOptimizer,
-    ) == real
+    assert patched() == real
     assert "| refine: LM optimize | 2 |" in capsys.readouterr().out
     assert _load("profile_gil").main([str(tmp_path / "nothing")]) == 2
     assert _load("profile_gil").main([str(root), "--calls", "0"]) == 2

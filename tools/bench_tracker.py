@@ -72,20 +72,6 @@ def write_synth(kind: str, out: Path, frames: int, seed: int = 0) -> Path:
     return out
 
 
-def parse_settings(items: list[str]) -> dict:
-    """``KEY=VALUE`` strings -> TrackerConfig overrides (VALUE read as JSON, else a string)."""
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise SystemExit(f"--set {item!r}: expected KEY=VALUE")
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
-    return out
-
-
 def run_one(
     seq_path: Path,
     features: str,
@@ -326,12 +312,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.pool:
         return pool(args.pool, Path(args.json or Path(args.work) / "tracker.json"), argv)
     logging.basicConfig(level=logging.WARNING)
-    settings = parse_settings(args.set)
     from ride_vo.errors import InputError
     from ride_vo.tracker import TrackerConfig
     from ride_vo.tracker import preset as get_preset
+    from ride_vo.tracking.config import parse_settings
 
     try:  # a bad setting or preset fails here, before any run, with the tracker's message
+        settings = parse_settings(args.set)
         TrackerConfig.from_dict(settings, base=get_preset(args.preset))
     except InputError as e:
         print(f"bench_tracker: {e}", file=sys.stderr)

@@ -53,18 +53,22 @@ def capture(sequence: str, features: str, frames: str, keep: int) -> dict[str, l
     calls: dict[str, list] = {s: [] for s in ORDER}
     lock = threading.Lock()
 
+    def remember(stage: str, fn, a: tuple, k: dict) -> None:
+        with lock:
+            if len(calls[stage]) < keep:
+                calls[stage].append((fn, a, k))
+
     def keeper(stage: str, fn):
         def call(*a, **k):
-            with lock:
-                if len(calls[stage]) < keep:
-                    calls[stage].append((fn, copy.deepcopy(a), copy.deepcopy(k)))
+            remember(stage, fn, copy.deepcopy(a), copy.deepcopy(k))
             return fn(*a, **k)
 
         return call
 
-    real = {s: getattr(importlib.import_module(m), f) for s, (m, f) in STAGES.items()}
-    for s, (m, f) in STAGES.items():
-        setattr(importlib.import_module(m), f, keeper(s, real[s]))
+    modules = {s: importlib.import_module(m) for s, (m, _) in STAGES.items()}
+    real = {s: getattr(modules[s], f) for s, (_, f) in STAGES.items()}
+    for s, (_, f) in STAGES.items():
+        setattr(modules[s], f, keeper(s, real[s]))
     import gtsam
 
     lm = gtsam.LevenbergMarquardtOptimizer
@@ -73,9 +77,7 @@ def capture(sequence: str, features: str, frames: str, keep: int) -> dict[str, l
         return lm(graph, values, params).optimize()
 
     def lm_keeper(graph, values, params):  # GTSAM's objects are kept, not copied
-        with lock:
-            if len(calls["refine: LM optimize"]) < keep:
-                calls["refine: LM optimize"].append((lm_optimize, (graph, values, params), {}))
+        remember("refine: LM optimize", lm_optimize, (graph, values, params), {})
         return lm(graph, values, params)
 
     gtsam.LevenbergMarquardtOptimizer = lm_keeper
@@ -88,8 +90,8 @@ def capture(sequence: str, features: str, frames: str, keep: int) -> dict[str, l
             tr.run(parse_frames(frames, len(seq)))
     finally:
         gtsam.LevenbergMarquardtOptimizer = lm
-        for s, (m, f) in STAGES.items():
-            setattr(importlib.import_module(m), f, real[s])
+        for s, (_, f) in STAGES.items():
+            setattr(modules[s], f, real[s])
     return calls
 
 

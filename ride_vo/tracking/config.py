@@ -152,8 +152,8 @@ AT_LEAST_1 = (
     "record_every", "write_every", "sgbm_block_size",
 )  # fmt: skip
 AT_LEAST_0 = (
-    "max_keypoints", "nms_radius", "guided_cell_px", "pnp_lo_iterations", "pnp_retry_iters", "ransac_seed",
-    "recover_keyframes", "prefetch_frames", "onnx_threads", "ba_relative_error_tol",
+    "max_keypoints", "nms_radius", "guided_cell_px", "pnp_lo_iterations", "pnp_retry_iters",
+    "ransac_seed", "recover_keyframes", "prefetch_frames", "onnx_threads", "ba_relative_error_tol",
     "check_max_rotation_deg", "kf_max_rotation_deg", "kf_max_translation_ratio",
 )  # fmt: skip
 POSITIVE = (
