@@ -37,7 +37,7 @@ def average_state_dicts(states: Sequence[dict[str, torch.Tensor]]) -> dict[str, 
         if any(v.shape != vals[0].shape for v in vals):
             raise ValueError(f"{k}: shapes differ ({[tuple(v.shape) for v in vals]})")
         if vals[0].is_floating_point():
-            out[k] = torch.stack([v.double() for v in vals]).mean(0).to(vals[0].dtype)
+            out[k] = torch.stack([v.float() for v in vals]).mean(0).to(vals[0].dtype)
         elif "num_batches_tracked" in k:
             out[k] = vals[0].clone()
         else:
