@@ -28,6 +28,10 @@ class StereoConfig:
     speckle_window: int = 50
     speckle_range: int = 2
     max_disparities: int = 256
+    # SGBM on the pair resized by this factor (INTER_AREA); the disparity map comes back to
+    # full size (nearest neighbour) in full-size pixels. 0.5: ~5x less time, depth within
+    # ~1 % of full size (docs/benchmarks/tracker.md, "Stereo depth at half size")
+    scale: float = 1.0
 
 
 def _gray(img: np.ndarray) -> np.ndarray:
@@ -68,10 +72,28 @@ def sgbm_disparity(
     ``lr_check="mirror"``: the right disparity comes from SGBM on the mirrored pair; a left
     pixel keeps its value when the right image's disparity at ``x - d`` agrees within
     ``lr_max_diff_px``. ``"internal"``: OpenCV's own check (``disp12MaxDiff``) inside one
-    pass, about half the time.
+    pass, about half the time. ``cfg.scale < 1``: the same on the resized pair (thresholds
+    in its pixels), the map brought back to the input's size and pixels.
     """
     cfg = cfg or StereoConfig()
     L, R = _gray(left), _gray(right)
+    if not 0 < cfg.scale <= 1:
+        raise ValueError(f"SGBM scale {cfg.scale!r} must be in (0, 1]")
+    if cfg.scale != 1:
+        h, w = L.shape[:2]
+        Ls = cv2.resize(L, None, fx=cfg.scale, fy=cfg.scale, interpolation=cv2.INTER_AREA)
+        Rs = cv2.resize(R, None, fx=cfg.scale, fy=cfg.scale, interpolation=cv2.INTER_AREA)
+        # the resized pair's focal length is fx * (its width / the full width)
+        d = _disparity(Ls, Rs, fx * Ls.shape[1] / w, baseline_mm, cfg)
+        d = cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST)
+        return (d * np.float32(w / Ls.shape[1])).astype(np.float32)
+    return _disparity(L, R, fx, baseline_mm, cfg)
+
+
+def _disparity(
+    L: np.ndarray, R: np.ndarray, fx: float, baseline_mm: float, cfg: StereoConfig
+) -> np.ndarray:
+    """:func:`sgbm_disparity` on a gray pair at its own size."""
     n = num_disparities(fx, baseline_mm, cfg.min_depth_mm, cfg.max_disparities)
     if cfg.lr_check == "internal":
         m = _sgbm(n, cfg, max(1, int(round(cfg.lr_max_diff_px))))

@@ -173,3 +173,39 @@ def test_predict_keypoints_projects_3d_points_and_shifts_the_rest():
     np.testing.assert_allclose(pred[:2], pts[:2] + [10.0, 0.0])
     np.testing.assert_allclose(pred[2], pts[2] + [10.0, 0.0])  # no 3D: the median shift
     np.testing.assert_allclose(g.predict_keypoints(K, pts, np.full((3, 3), np.nan), T), pts)
+
+
+def test_stereo_depth_sgbm_at_half_size_matches_rendered_truth(tmp_path):
+    from tracker_scene import make_sequence
+
+    from ride_vo.datasets import open_sequence
+    from ride_vo.features import load_extractor
+    from ride_vo.stereo_depth import (
+        StereoConfig,
+        keypoint_depth_sgbm,
+        sample_map,
+        sgbm_disparity,
+    )
+
+    root, _ = make_sequence(tmp_path / "s", n_frames=1, depth=True)
+    seq = open_sequence(root)
+    r = seq.rectification
+    fr = seq[0]
+    L, R = r.rectify_pair(fr.left, fr.right)
+    fx, b = r.K[0, 0], r.baseline_mm
+    half = StereoConfig(scale=0.5)
+    d_full, d_half = sgbm_disparity(L, R, fx, b), sgbm_disparity(L, R, fx, b, half)
+    assert d_half.shape == d_full.shape == L.shape[:2] and d_half.dtype == np.float32
+    both = np.isfinite(d_full) & np.isfinite(d_half)
+    assert both.mean() > 0.3
+    # the same disparities in full-size pixels, to the half-size map's precision
+    assert np.median(np.abs(d_half[both] - d_full[both])) < 0.5
+    fl = load_extractor("sift", max_keypoints=800)(L)
+    truth = sample_map(r.rectify_depth(fr.depth_mm), fl.keypoints)
+    z, coverage = keypoint_depth_sgbm(L, R, fl.keypoints, fx, b, half)
+    ok = np.isfinite(z) & np.isfinite(truth)
+    assert ok.mean() > 0.5 and 0.3 < coverage <= 1.0
+    # this scene is 256 x 200 px, so SGBM sees 128 x 100: measured ~0.021 (full size ~0.007)
+    assert np.median(np.abs(z[ok] - truth[ok]) / truth[ok]) < 0.035
+    with pytest.raises(ValueError, match="scale"):
+        sgbm_disparity(L, R, fx, b, StereoConfig(scale=0.0))

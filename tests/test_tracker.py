@@ -158,6 +158,8 @@ def test_config_presets_files_and_frame_ranges(tmp_path):
         ({"ratio": 0, "depth": "foo"}, "sgbm, sparse; ratio 0.0 must be in (0, 1]"),
         ({"max_depth_mm": 10}, "max_depth_mm 10.0 must exceed min_depth_mm"),
         ({"sgbm_block_size": 4}, "sgbm_block_size 4 must be odd"),
+        ({"sgbm_scale": 0}, "sgbm_scale 0.0 must be in (0, 1]"),
+        ({"sgbm_scale": 2}, "sgbm_scale 2.0 must be in (0, 1]"),
     ]:
         with pytest.raises(InputError, match=re.escape(why)):
             TrackerConfig.from_dict(bad)
@@ -482,3 +484,23 @@ def test_window_tolerance_reaches_the_refinement_and_its_iterations_are_reported
     default, loose = runs[1e-3], runs[0.5]
     assert default["windows"] >= 2 and default["windows"] == loose["windows"]
     assert 1 <= loose["mean_iterations"] < default["mean_iterations"] <= 10
+
+
+def test_sgbm_scale_reaches_the_stereo_depth(tmp_path, monkeypatch):
+    """``sgbm_scale`` is the scale SGBM runs at on keyframes (full size by default)."""
+    import ride_vo.stereo_depth as sd
+
+    root, _ = make_sequence(tmp_path / "seq", n_frames=3)
+    seen: list[float] = []
+    real = sd.sgbm_disparity
+
+    def spy(left, right, fx, baseline_mm, cfg=None):
+        seen.append(cfg.scale)
+        return real(left, right, fx, baseline_mm, cfg)
+
+    monkeypatch.setattr(sd, "sgbm_disparity", spy)
+    for scale, out in ((1.0, "a"), (0.5, "b")):
+        seen.clear()
+        cfg = TrackerConfig(features="orb", record=False, sgbm_scale=scale)
+        track(open_sequence(root), cfg, tmp_path / out)
+        assert seen and set(seen) == {scale}

@@ -66,6 +66,9 @@ class TrackerConfig:
     max_depth_mm: float = 300.0
     sgbm_block_size: int = 5
     sgbm_lr_check: str = "internal"  # internal (one SGBM pass) | mirror (second pass, stricter)
+    # SGBM on the pair resized by this factor (0.5: a quarter of the pixels and half the
+    # disparities), its disparity map brought back to full size
+    sgbm_scale: float = 1.0
     # keyframes and tracking loss
     kf_inlier_ratio: float = (
         0.75  # ORB-SLAM's stereo rule (0.5 measured: fewer keyframes, mixed ATE)
@@ -159,7 +162,7 @@ AT_LEAST_0 = (
 POSITIVE = (
     "ransac_threshold_px", "pnp_threshold_px", "min_depth_mm", "pixel_sigma", "stereo_sigma",
 )  # fmt: skip
-FRACTION = ("ratio", "kf_inlier_ratio")  # (0, 1]
+FRACTION = ("ratio", "kf_inlier_ratio", "sgbm_scale")  # (0, 1]
 UNIT = ("dual_softmax_threshold", "check_min_support")  # [0, 1]
 
 

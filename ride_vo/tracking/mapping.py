@@ -53,6 +53,7 @@ class Map:
             max_depth_mm=cfg.max_depth_mm,
             block_size=cfg.sgbm_block_size,
             lr_check=cfg.sgbm_lr_check,
+            scale=cfg.sgbm_scale,
         )
         self.keyframes: list[Keyframe] = []
         self.landmarks = Landmarks()
