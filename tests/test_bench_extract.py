@@ -117,3 +117,30 @@ def test_bench_run_reports_fps_per_method_and_size(tmp_path, capsys):
         main(["bench", "run", str(root), "--sizes", "32"])
     assert exc.value.code == 2
     assert "too small" in capsys.readouterr().err
+
+
+def test_bench_run_against_runs_each_row_with_and_without_the_settings(tmp_path, capsys):
+    import json
+
+    from tracker_scene import make_sequence
+
+    from ride_vo.cli import main
+
+    root, _ = make_sequence(tmp_path / "seq", n_frames=4)
+    out, md = tmp_path / "run.json", tmp_path / "run.md"
+    argv = ["bench", "run", str(root), "--features", "orb", "--frames", "3", "--set",
+            "record_every=2", "--against", "sgbm_scale=0.5", "-o", str(out),
+            "--markdown", str(md)]  # fmt: skip
+    assert main(argv) == 0
+    res = json.loads(out.read_text())
+    assert res["against"] == {"sgbm_scale": 0.5} and res["settings"] == {"record_every": 2}
+    assert [r["against"] for r in res["rows"]] == [{}, {"sgbm_scale": 0.5}]
+    assert all(r["posed"] >= 2 for r in res["rows"])
+    text = md.read_text()
+    assert "| current | orb |" in text and "| current, sgbm_scale=0.5 | orb |" in text
+    # a bad --against setting is one line and exit 2 before any run
+    capsys.readouterr()
+    assert main([*argv[:-6], "--against", "sgbm_scale=3", "-o", str(tmp_path / "x.json")]) == 2
+    err = capsys.readouterr().err
+    assert "sgbm_scale 3.0 must be in (0, 1]" in err and "Traceback" not in err
+    assert not (tmp_path / "x.json").exists()

@@ -125,6 +125,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="tracker settings for every run (JSON values), e.g. prefetch_frames=0",
     )
     p.add_argument(
+        "--against",
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        help="also run each row with these tracker settings over --set, alternating with "
+        "--set alone (a setting's cost beside its baseline in one run), e.g. sgbm_scale=0.5",
+    )
+    p.add_argument(
         "--baseline",
         metavar="SRC",
         default=None,
@@ -233,6 +241,13 @@ def bench_one(
     }
 
 
+def _label(row: dict) -> str:
+    """The code column: 'current' or 'baseline', with the --against settings of the row."""
+    extra = row.get("against") or {}
+    code = row.get("code", "current")
+    return code + "".join(f", {k}={json.dumps(v)}" for k, v in extra.items())
+
+
 def markdown_table(result: dict) -> str:
     from ride_vo.tracking.report import MAIN_STAGES as STAGES  # the ms_per_frame keys
 
@@ -262,7 +277,7 @@ def markdown_table(result: dict) -> str:
         med = "-" if r.get("backend_ms_median") is None else f"{r['backend_ms_median']:.0f}"
         ate = "-" if r.get("ate_sim3_mm") is None else f"{r['ate_sim3_mm']:.3f}"
         lines.append(
-            f"| {r.get('code', 'current')} | {r['features']} | {size} | "
+            f"| {_label(r)} | {r['features']} | {size} | "
             f"{r['posed']}/{r['frames']} | {r['fps']:.2f} | {r['cpu_ms_per_frame']:.0f} | "
             f"{ms.get('features', 0.0):.0f} | "
             f"{r['backend_ms_mean']:.0f} / {med} | {stages} / {other:.0f} | {ate} |"
@@ -276,6 +291,13 @@ def main(args: argparse.Namespace) -> int:
     start, end = args.frames
     seq = open_sequence(args.sequence, ground_truth=args.ground_truth)
     settings = _settings(args.set)
+    from ride_vo.tracking.config import parse_settings
+
+    against = parse_settings(args.against, flag="bench run: --against") if args.against else {}
+    if against:  # the current tree's names, types and ranges, before any run
+        from ride_vo.tracking.config import TrackerConfig
+
+        TrackerConfig.from_dict({**settings, **against})
     if args.baseline is not None and not (Path(args.baseline) / "ride_vo").is_dir():
         from ride_vo.errors import InputError
 
@@ -287,6 +309,7 @@ def main(args: argparse.Namespace) -> int:
         "preset": args.preset,
         "record": args.record,
         "settings": settings,
+        "against": against,
         "baseline": args.baseline,
         "machine": {
             "platform": platform.platform(),
@@ -297,29 +320,33 @@ def main(args: argparse.Namespace) -> int:
         "rows": [],
     }
     sources = [None] if args.baseline is None else [args.baseline, None]
+    variants = [{}] + ([against] if against else [])
     for rnd in range(max(1, args.repeat)):
         for features in args.features:
             for size in args.sizes:
                 for src in sources:
-                    row = bench_one(
-                        seq,
-                        features,
-                        size,
-                        (start, end),
-                        args.preset,
-                        args.record,
-                        settings,
-                        src,
-                        args.ground_truth,
-                    )
-                    row["round"] = rnd
-                    result["rows"].append(row)
-                    print(
-                        f"{row['code']} {row['features']} @ {row['input_size'] or 'native'}: "
-                        f"{row['fps']:.2f} fps, {row['cpu_ms_per_frame']:.0f} CPU ms/frame "
-                        f"({row['posed']}/{row['frames']} posed)",
-                        flush=True,
-                    )
+                    for extra in variants:
+                        row = bench_one(
+                            seq,
+                            features,
+                            size,
+                            (start, end),
+                            args.preset,
+                            args.record,
+                            {**settings, **extra},
+                            src,
+                            args.ground_truth,
+                        )
+                        row["round"] = rnd
+                        row["against"] = extra
+                        result["rows"].append(row)
+                        print(
+                            f"{_label(row)} {row['features']} @ "
+                            f"{row['input_size'] or 'native'}: {row['fps']:.2f} fps, "
+                            f"{row['cpu_ms_per_frame']:.0f} CPU ms/frame "
+                            f"({row['posed']}/{row['frames']} posed)",
+                            flush=True,
+                        )
     result["machine"]["loadavg_end"] = list(os.getloadavg())
     table = markdown_table(result)
     print(table)
