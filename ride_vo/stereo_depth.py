@@ -86,7 +86,7 @@ def sgbm_disparity(
         # the resized pair's focal length is fx * (its width / the full width)
         d = _disparity(Ls, Rs, fx * Ls.shape[1] / w, baseline_mm, cfg)
         d = cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST)
-        return (d * np.float32(w / Ls.shape[1])).astype(np.float32)
+        return d * np.float32(w / Ls.shape[1])  # float32, as the map
     return _disparity(L, R, fx, baseline_mm, cfg)
 
 

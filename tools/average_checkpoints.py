@@ -50,7 +50,12 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from ride_vo.errors import InputError
-    from ride_vo.ride.export import CHECKPOINT_FORMAT, model_from_checkpoint_dict, read_checkpoint
+    from ride_vo.ride.export import (
+        CHECKPOINT_FORMAT,
+        checkpoint_info,
+        model_from_checkpoint_dict,
+        read_checkpoint,
+    )
     from ride_vo.ride.train.averaging import average_state_dicts, recalibrate_batchnorm
     from ride_vo.ride.train.trainer import eval_state_dict
 
@@ -74,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"average_checkpoints: {exc}", file=sys.stderr)
         return 2
     model = model_from_checkpoint_dict({"config": cks[0]["config"], "model": state}, "average")
-    iterations = [int(c.get("iteration", (c.get("info") or {}).get("iteration", 0))) for c in cks]
+    iterations = [int(checkpoint_info(c).get("iteration", 0)) for c in cks]
     info = {
         "iteration": max(iterations),
         "averaged_from": [

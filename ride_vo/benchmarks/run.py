@@ -290,13 +290,11 @@ def main(args: argparse.Namespace) -> int:
 
     start, end = args.frames
     seq = open_sequence(args.sequence, ground_truth=args.ground_truth)
+    from ride_vo.tracking.config import TrackerConfig, parse_settings
+
     settings = _settings(args.set)
-    from ride_vo.tracking.config import parse_settings
-
-    against = parse_settings(args.against, flag="bench run: --against") if args.against else {}
+    against = parse_settings(args.against, flag="bench run: --against")
     if against:  # the current tree's names, types and ranges, before any run
-        from ride_vo.tracking.config import TrackerConfig
-
         TrackerConfig.from_dict({**settings, **against})
     if args.baseline is not None and not (Path(args.baseline) / "ride_vo").is_dir():
         from ride_vo.errors import InputError

@@ -9,8 +9,9 @@ trajectory (fine-tunes of one state, or states of one run), whose weights lie in
 ``average_state_dicts(states) -> state``: floating-point entries are averaged (weights and
 BatchNorm running statistics); integer entries (e2cnn's index buffers, BatchNorm's batch
 counters) must agree and are taken from the first. ``recalibrate_batchnorm(model, batches)``
-resets every BatchNorm layer's running statistics and measures them again as a cumulative
-mean over the given input batches (train-mode forward passes, no gradients).
+measures every BatchNorm layer's running statistics again as a cumulative mean over the
+given input batches (``torch.optim.swa_utils.update_bn``: train-mode forward passes, no
+gradients).
 """
 
 from __future__ import annotations
@@ -47,24 +48,23 @@ def average_state_dicts(states: Sequence[dict[str, torch.Tensor]]) -> dict[str, 
     return out
 
 
-@torch.no_grad()
 def recalibrate_batchnorm(model: torch.nn.Module, batches: Iterable[torch.Tensor]) -> int:
     """Measure every BatchNorm layer's running mean and variance again over ``batches``
-    (cumulative averages, as ``torch.optim.swa_utils.update_bn``). Returns the number of
+    (cumulative averages: ``torch.optim.swa_utils.update_bn``). Returns the number of
     batches; the model is left in eval mode."""
-    bns = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
-    momenta = [m.momentum for m in bns]
-    for m in bns:
-        m.reset_running_stats()
-        m.momentum = None
-    model.train()
+    from torch.optim.swa_utils import update_bn
+
     n = 0
-    for x in batches:
-        model(x)
-        n += 1
-    for m, mom in zip(bns, momenta):
-        m.momentum = mom
+
+    def counted() -> Iterable[torch.Tensor]:
+        nonlocal n
+        for x in batches:
+            n += 1
+            yield x
+
+    update_bn(counted(), model)
     model.eval()
-    if n == 0 and bns:
+    has_bn = any(isinstance(m, torch.nn.modules.batchnorm._BatchNorm) for m in model.modules())
+    if n == 0 and has_bn:
         raise ValueError("no batches to measure the BatchNorm statistics on")
     return n
