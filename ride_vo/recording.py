@@ -23,37 +23,20 @@ inside the class so the module imports without it.
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
+
+from ride_vo.datasets.conventions import matrix_to_quat_xyzw
 
 INLIER_COLOR = (40, 220, 60)
 OUTLIER_COLOR = (230, 40, 40)
 KEYPOINT_COLOR = (255, 200, 0)
 EST_COLOR = (0, 160, 255)
 GT_COLOR = (255, 120, 0)
-
-
-def _quat_xyzw(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion (x, y, z, w) of a rotation matrix (Shepperd's method, w >= 0)."""
-    R = np.asarray(R, dtype=np.float64)
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    if tr > 0:
-        s = 2.0 * np.sqrt(tr + 1.0)
-        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, s / 4]
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        q = [s / 4, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s]
-    elif R[1, 1] > R[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        q = [(R[0, 1] + R[1, 0]) / s, s / 4, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s]
-    else:
-        s = 2.0 * np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, s / 4, (R[1, 0] - R[0, 1]) / s]
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return -q if q[3] < 0 else q
 
 
 # Rows are gathered per entity and written as one chunk a minute (or per 32 MiB)
@@ -82,44 +65,81 @@ class Recorder:
         self.max_match_lines = max_match_lines
         self._traj: list[np.ndarray] = []
         self._kf_pos: list[np.ndarray] = []
+        self._stream: Any = None
+        self._rr: Any = None
+        self._open_error: BaseException | None = None
+        self._opener: threading.Thread | None = None
         if not self.enabled:
             return
-        import rerun as rr
-        import rerun.blueprint as rrb
+        # importing rerun and sending the blueprint take about a second of Python; they run
+        # on a thread while the tracker reads and extracts the first frame (GIL-free work),
+        # and the first call that needs the stream waits for them (``rec``)
+        self._opener = threading.Thread(
+            target=self._open, args=(str(path), app_id), name="ride-vo-recording-open", daemon=True
+        )
+        self._opener.start()
 
-        self.rr = rr
-        self.rec = rr.RecordingStream(
-            app_id,
-            batcher_config=rr.ChunkBatcherConfig(
-                flush_tick=FLUSH_TICK_S, flush_num_bytes=FLUSH_BYTES, flush_num_rows=1 << 20
-            ),
-        )
-        self.rec.save(str(path))
-        blueprint = rrb.Blueprint(
-            rrb.Horizontal(
-                rrb.Spatial3DView(name="trajectory and map", origin="world"),
-                rrb.Vertical(
-                    rrb.Spatial2DView(name="left image and matches", origin="world/camera/image"),
-                    rrb.TimeSeriesView(name="inliers", origin="plots/inliers_and_matches"),
-                    rrb.TimeSeriesView(name="time per stage (ms)", origin="plots/time_ms"),
-                    row_shares=[3, 1, 1],
+    def _open(self, path: str, app_id: str) -> None:
+        try:
+            import rerun as rr
+            import rerun.blueprint as rrb
+
+            rec = rr.RecordingStream(
+                app_id,
+                batcher_config=rr.ChunkBatcherConfig(
+                    flush_tick=FLUSH_TICK_S, flush_num_bytes=FLUSH_BYTES, flush_num_rows=1 << 20
                 ),
-                column_shares=[1, 1],
-            ),
-            collapse_panels=True,
-        )
-        self.rec.send_blueprint(blueprint)
-        self.rec.log("world", rr.ViewCoordinates.RDF, static=True)  # x right, y down, z fwd
-        self.rec.log(
-            "world/camera",
-            rr.Pinhole(
-                image_from_camera=self.K,
-                width=self.w,
-                height=self.h,
-                image_plane_distance=5.0,
-            ),
-            static=True,
-        )
+            )
+            rec.save(path)
+            blueprint = rrb.Blueprint(
+                rrb.Horizontal(
+                    rrb.Spatial3DView(name="trajectory and map", origin="world"),
+                    rrb.Vertical(
+                        rrb.Spatial2DView(
+                            name="left image and matches", origin="world/camera/image"
+                        ),
+                        rrb.TimeSeriesView(name="inliers", origin="plots/inliers_and_matches"),
+                        rrb.TimeSeriesView(name="time per stage (ms)", origin="plots/time_ms"),
+                        row_shares=[3, 1, 1],
+                    ),
+                    column_shares=[1, 1],
+                ),
+                collapse_panels=True,
+            )
+            rec.send_blueprint(blueprint)
+            rec.log("world", rr.ViewCoordinates.RDF, static=True)  # x right, y down, z fwd
+            rec.log(
+                "world/camera",
+                rr.Pinhole(
+                    image_from_camera=self.K,
+                    width=self.w,
+                    height=self.h,
+                    image_plane_distance=5.0,
+                ),
+                static=True,
+            )
+            self._rr, self._stream = rr, rec
+        except BaseException as e:  # raised to the first caller of ``rec`` (see there)
+            self._open_error = e
+
+    @property
+    def rec(self) -> Any:
+        """The rerun stream, once opened; an error in opening it is raised here (the
+        recording observer then stops recording with a warning, the run goes on)."""
+        if self._opener is not None:
+            self._opener.join()
+            self._opener = None
+        if self._open_error is not None:
+            self.enabled = False
+            err, self._open_error = self._open_error, None
+            raise err
+        return self._stream
+
+    @property
+    def rr(self) -> Any:
+        """The rerun module (after the stream is open)."""
+        self.rec  # noqa: B018  (waits for the opening thread)
+        return self._rr
 
     # ---- per run ------------------------------------------------------------------------
 
@@ -194,7 +214,8 @@ class Recorder:
         self.rec.log(
             "world/camera",
             rr.Transform3D(
-                translation=T_wc[:3, 3], quaternion=rr.Quaternion(xyzw=_quat_xyzw(T_wc[:3, :3]))
+                translation=T_wc[:3, 3],
+                quaternion=rr.Quaternion(xyzw=matrix_to_quat_xyzw(T_wc[:3, :3])),
             ),
         )
         self._traj.append(T_wc[:3, 3].astype(np.float32))
@@ -246,9 +267,11 @@ class Recorder:
             self.rec.log("events", self.rr.TextLog(text))
 
     def close(self) -> None:
+        """Finish the file (raises the opening's error if no call has yet)."""
         if self.enabled:
-            self.rec.flush()
-            self.rec.disconnect()  # finalises the file (footer/manifest)
+            rec = self.rec
+            rec.flush()
+            rec.disconnect()  # finalises the file (footer/manifest)
             self.enabled = False
 
 

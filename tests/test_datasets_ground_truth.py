@@ -72,3 +72,22 @@ def test_bad_files(tmp_path):
     (tmp_path / "f.txt").write_text("0 1 2 3\n")
     with pytest.raises(InputError, match="f.txt:1: TUM rows need 8 columns"):
         read_ground_truth(tmp_path / "f.txt")
+
+
+def test_quaternions_are_xyzw_with_w_non_negative_and_round_trip():
+    from ride_vo.datasets.conventions import matrix_to_quat_xyzw, quat_xyzw_to_matrix
+
+    c, s = np.cos(np.pi / 3), np.sin(np.pi / 3)  # 60 degrees about z: (0, 0, sin 30, cos 30)
+    Rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    np.testing.assert_allclose(matrix_to_quat_xyzw(Rz), [0, 0, 0.5, np.sqrt(3) / 2], atol=1e-12)
+    np.testing.assert_allclose(
+        matrix_to_quat_xyzw(np.diag([1.0, -1, -1])), [1, 0, 0, 0], atol=1e-12
+    )
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        q = rng.normal(size=4)
+        R = quat_xyzw_to_matrix(q)  # normalises
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+        q2 = matrix_to_quat_xyzw(R)
+        assert q2[3] >= 0
+        np.testing.assert_allclose(q2, np.sign(q[3]) * q / np.linalg.norm(q), atol=1e-9)

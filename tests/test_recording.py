@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from tracker_scene import make_sequence
 
 from ride_vo.datasets import open_sequence
@@ -97,3 +98,38 @@ def test_map_blocks_hold_the_whole_map_once(tmp_path, monkeypatch):
     assert len(P) == summary["map_points"] > 100
     # the refined map as points.ply has it (this sequence's rectification is the identity)
     np.testing.assert_allclose(P, read_ply_points(tmp_path / "out" / "points.ply"), atol=1e-3)
+
+
+def test_a_recording_that_cannot_open_stops_with_a_warning_and_the_run_goes_on(
+    tmp_path, monkeypatch
+):
+    """The stream opens on a thread; its error reaches the first call, the recording
+    observer records why, and every other output of the run is complete."""
+    import json
+
+    from ride_vo.datasets.conventions import read_tum
+
+    def fail(self, path, app_id):
+        self._open_error = OSError(f"{path}: cannot write")
+
+    monkeypatch.setattr(Recorder, "_open", fail)
+    root, _ = make_sequence(tmp_path / "seq", n_frames=4)
+    res = track(
+        open_sequence(root), TrackerConfig(features="orb", max_keypoints=800), tmp_path / "out"
+    )
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert "cannot write" in summary["recording_error"] == res.summary["recording_error"]
+    assert summary["frames_processed"] == summary["frames_posed"] == 4
+    assert len(read_tum(tmp_path / "out" / "trajectory.txt")[0]) == 4
+
+
+def test_an_unused_recorder_that_cannot_open_raises_on_close(tmp_path, monkeypatch):
+    def fail(self, path, app_id):
+        self._open_error = OSError("no")
+
+    monkeypatch.setattr(Recorder, "_open", fail)
+    rec = Recorder(tmp_path / "r.rrd", np.eye(3), (10, 10))
+    with pytest.raises(OSError, match="no"):
+        rec.close()
+    rec.log_pose(np.eye(4))  # disabled from then on: a no-op
+    rec.close()

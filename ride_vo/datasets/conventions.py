@@ -42,24 +42,27 @@ def encode_scared_pose(T_wc: np.ndarray, convention: str = SCARED_POSE_CONVENTIO
     return np.linalg.inv(T) if convention == "T_cw" else T.copy()
 
 
-# ---- rotations: quaternions are (x, y, z, w) here, TUM's order -------------------------
+# ---- rotations: quaternions are (x, y, z, w) here, TUM's and rerun's order; evo's
+# transformations module, which does the conversions, orders them (w, x, y, z) -----------
 
 
 def quat_xyzw_to_matrix(q: np.ndarray) -> np.ndarray:
-    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    """Rotation matrix of a quaternion (x, y, z, w), normalised first."""
+    from evo.core import transformations as tf
+
+    x, y, z, w = np.asarray(q, dtype=np.float64)
+    return tf.quaternion_matrix([w, x, y, z])[:3, :3]
 
 
 def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
+    """Unit quaternion (x, y, z, w) of a rotation matrix, with w >= 0."""
+    from evo.core import transformations as tf
 
-    return Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat()  # xyzw
+    M = np.eye(4)
+    M[:3, :3] = np.asarray(R, dtype=np.float64)
+    w, x, y, z = tf.quaternion_from_matrix(M)  # the eigenvector method, w >= 0
+    q = np.array([x, y, z, w]) / np.linalg.norm([x, y, z, w])
+    return -q if q[3] < 0 else q
 
 
 def pose_to_tum_row(T_wc: np.ndarray, scale: float = 1.0) -> np.ndarray:

@@ -182,7 +182,12 @@ class RecordingObserver:
                 [("set_frame", (self._last_frame,))] + self.map_calls(view, 0, view.map_size())
             )
         self.flush()
-        self.rec.close()
+        try:
+            self.rec.close()
+        except Exception as e:  # as in _apply_safely: a recording error never stops the run
+            if not self.failed:
+                self.failed = f"{type(e).__name__}: {e}"
+                log.warning("recording could not be finished: %s", self.failed)
 
 
 class OutputWriter:

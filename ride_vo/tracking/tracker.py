@@ -140,7 +140,7 @@ class Tracker:
         ]
         # import the stages' libraries now, so their import time counts as setup rather
         # than as the first keyframe's depth or refinement
-        import scipy.spatial.transform  # noqa: F401  (the trajectory writer's quaternions)
+        import evo.core.transformations  # noqa: F401  (the trajectory writer's quaternions)
 
         import ride_vo.matching  # noqa: F401
         import ride_vo.stereo_depth  # noqa: F401
