@@ -14,6 +14,7 @@ list), best.pt and the logs; commit it to keep the run (git add model/training/C
   bash tools/train.sh ride-t --init-from model/ride-t.pt # new run from the shipped weights
   THREADS=2 bash tools/train.sh ride-t --resume          # torch threads (default 1)
   FOREGROUND=1 bash tools/train.sh ...                   # run in the foreground
+  NICE=0 bash tools/train.sh ride-t --resume             # scheduling priority (default 19)
   OUT=model/training/ride-p bash tools/train.sh ride-p --init-from model/ride-t.pt \
     --teacher model/ride-t.pt --keypoint-target peaks    # a lighter trunk: ride-t's pruned
                                                          # fields, distilled from ride-t
@@ -77,5 +78,7 @@ cmd=(.venv/bin/ride-vo train --config "$CONFIG"
 if [ -n "${FOREGROUND:-}" ]; then
   exec "${cmd[@]}"
 fi
-nohup "${cmd[@]}" >> "$OUT/train.log" 2>&1 &
+# the lowest CPU priority by default: the run takes an idle core at full speed and yields
+# to the tracker, evaluations and benchmarks on a shared machine (NICE=0: normal priority)
+nohup nice -n "${NICE:-19}" "${cmd[@]}" >> "$OUT/train.log" 2>&1 &
 echo "started $CONFIG pid $! (log $OUT/train.log)"
