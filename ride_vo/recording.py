@@ -122,6 +122,10 @@ class Recorder:
         except BaseException as e:  # raised to the first caller of ``rec`` (see there)
             self._open_error = e
 
+    def ready(self) -> bool:
+        """Whether the stream is open (or failed to open): a call would not wait."""
+        return self._opener is None or not self._opener.is_alive()
+
     @property
     def rec(self) -> Any:
         """The rerun stream, once opened; an error in opening it is raised here (the

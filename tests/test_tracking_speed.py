@@ -300,3 +300,42 @@ def test_a_failing_recorder_stops_the_recording_not_the_run(scene, tmp_path, mon
         assert (out / outputs.RECORDING).stat().st_size > 0  # what was logged is kept
         assert "recording     stopped early (OSError: disk full)" in report(s, out)
     assert caplog.text.count("recording stopped") == 2
+
+
+def test_a_slow_opening_recorder_holds_the_same_rows_and_frames_wait_for_it(
+    scene, tmp_path, monkeypatch
+):
+    """While run.rrd is still opening on its thread, frames wait in the recording observer
+    (at most QUEUE_FRAMES, then the tracker waits) and go out in order once it is open."""
+    import threading
+
+    from ride_vo.recording import Recorder
+    from ride_vo.tracking.observers import RecordingObserver
+
+    cfg = TrackerConfig(features="orb", max_keypoints=800, record=True)
+    track(open_sequence(scene), cfg, tmp_path / "prompt")
+    gate = threading.Event()
+    opened = Recorder._open
+    waited: list[int] = []
+
+    def slow_open(self, path, app_id):
+        gate.wait(30)  # opens only when the test lets it
+        opened(self, path, app_id)
+
+    submit = RecordingObserver._submit
+
+    def spy(self, calls):
+        waited.append(len(self._pending))
+        if len(self._pending) == RecordingObserver.QUEUE_FRAMES:
+            gate.set()  # the next frame would make the tracker wait: let the opening finish
+        submit(self, calls)
+
+    monkeypatch.setattr(Recorder, "_open", slow_open)
+    monkeypatch.setattr(RecordingObserver, "_submit", spy)
+    res = track(open_sequence(scene), cfg, tmp_path / "slow")
+    assert res.summary["recording_error"] is None
+    assert waited[: RecordingObserver.QUEUE_FRAMES + 1] == list(
+        range(RecordingObserver.QUEUE_FRAMES + 1)
+    )
+    a, b = (_rrd_rows(tmp_path / d / outputs.RECORDING) for d in ("prompt", "slow"))
+    assert "/world/camera/image/matches" in a and a == b

@@ -85,6 +85,7 @@ class RecordingObserver:
         self._map_logged = 0  # landmarks logged so far
         self._last_frame: int | None = None  # the last frame handed over
         self._jobs: queue.Queue | None = None
+        self._pending: list[list[tuple[str, tuple]]] = []  # frames waiting for the opening
         self._worker: threading.Thread | None = None
         if background and getattr(recorder, "enabled", False):
             self._jobs = queue.Queue(maxsize=self.QUEUE_FRAMES)
@@ -161,13 +162,23 @@ class RecordingObserver:
     def _submit(self, calls: list[tuple[str, tuple]]) -> None:
         if not calls:
             return
-        if self._jobs is None:
-            self._apply_safely(calls)
-        else:
+        if self._jobs is not None:
             self._jobs.put(calls)
+            return
+        # while the recorder is still opening (on its thread), up to QUEUE_FRAMES frames
+        # wait here instead of the tracker; then they go out in order, before this one
+        self._pending.append(calls)
+        if len(self._pending) <= self.QUEUE_FRAMES and not _ready(self.rec):
+            return
+        pending, self._pending = self._pending, []
+        for c in pending:
+            self._apply_safely(c)
 
     def flush(self) -> None:
-        """Wait until every frame handed over so far is logged (a no-op when synchronous)."""
+        """Wait until every frame handed over so far is logged."""
+        pending, self._pending = self._pending, []
+        for c in pending:
+            self._apply_safely(c)
         if self._worker is not None:
             assert self._jobs is not None
             self._jobs.put(None)
@@ -188,6 +199,12 @@ class RecordingObserver:
             if not self.failed:
                 self.failed = f"{type(e).__name__}: {e}"
                 log.warning("recording could not be finished: %s", self.failed)
+
+
+def _ready(recorder: Any) -> bool:
+    """Whether ``recorder`` takes calls without waiting (one without ``ready`` always does)."""
+    ready = getattr(recorder, "ready", None)
+    return True if ready is None else bool(ready())
 
 
 class OutputWriter:
