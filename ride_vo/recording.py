@@ -7,7 +7,11 @@ Entity layout (all 3D in mm, the tracker's world = the first keyframe's left cam
 - ``world/camera/image``: the rectified left image (JPEG); ``.../keypoints`` (Points2D) and
   ``.../matches`` (LineStrips2D from the keyframe keypoint to the current one, inliers
   green, outliers red) are drawn on it.
-- ``world/trajectory/estimated``: the estimated camera path so far (LineStrips3D);
+- ``world/trajectory/estimated/<block>``: the estimated camera path so far (LineStrips3D),
+  in blocks of ``TRAJECTORY_BLOCK`` consecutive positions (``0000``, ``0001``, ...; each
+  block starts at the previous one's last position, so the line is continuous): a frame
+  logs the block its position went into, a refinement the blocks from the first position
+  it moved on;
   ``world/trajectory/ground_truth`` when the sequence has one (static, expressed in the
   tracker's world by the first frame's pose); ``world/keyframes`` (Points3D).
 - ``world/map_points/<block>``: the map's points (Points3D), in blocks of 2,048
@@ -44,6 +48,10 @@ GT_COLOR = (255, 120, 0)
 # a few dozen chunks instead of ~1,400, and each log call costs less
 FLUSH_TICK_S = 60.0
 FLUSH_BYTES = 32 << 20
+# the estimated path is logged in blocks of this many positions (one entity each), so that
+# a frame logs one block, not the whole path: the recording grows with the path's length,
+# not with its square
+TRAJECTORY_BLOCK = 128
 
 
 class Recorder:
@@ -223,11 +231,7 @@ class Recorder:
             ),
         )
         self._traj.append(T_wc[:3, 3].astype(np.float32))
-        if len(self._traj) >= 2:
-            self.rec.log(
-                "world/trajectory/estimated",
-                rr.LineStrips3D([np.array(self._traj)], colors=[EST_COLOR], radii=[0.1]),
-            )
+        self._log_path(len(self._traj) - 1)
         if is_keyframe:
             self._kf_pos.append(T_wc[:3, 3].astype(np.float32))
             self.rec.log(
@@ -236,14 +240,34 @@ class Recorder:
             )
 
     def replace_trajectory(self, positions_mm: np.ndarray) -> None:
-        """After a refinement: the whole estimated path (N,3) anew."""
+        """After a refinement: the estimated path (N,3) anew; only the blocks from the first
+        position that moved on are logged again (a window refinement moves the tail)."""
         if not self.enabled:
             return
-        self._traj = [p.astype(np.float32) for p in np.asarray(positions_mm)]
-        if len(self._traj) >= 2:
+        new = np.asarray(positions_mm, dtype=np.float32).reshape(-1, 3)
+        old = np.asarray(self._traj, dtype=np.float32).reshape(-1, 3)
+        n = min(len(new), len(old))
+        moved = np.flatnonzero(np.any(new[:n] != old[:n], axis=1))
+        first = int(moved[0]) if len(moved) else n
+        self._traj = list(new)
+        B = TRAJECTORY_BLOCK
+        last_old = (len(old) - 1) // B if len(old) else -1
+        for b in range((len(new) - 1) // B + 1, last_old + 1):  # a shorter path: clear the rest
+            self.rec.log(f"world/trajectory/estimated/{b:04d}", self.rr.Clear(recursive=False))
+        for b in range(first // B, (len(new) - 1) // B + 1):
+            self._log_path(b * B)
+
+    def _log_path(self, index: int) -> None:
+        """Log the block of the estimated path that holds position ``index``: positions
+        ``b * B - 1`` (the previous block's last, so that the line is continuous) to
+        ``(b + 1) * B - 1`` of the path so far."""
+        B = TRAJECTORY_BLOCK
+        b = index // B
+        pts = self._traj[max(0, b * B - 1) : (b + 1) * B]
+        if len(pts) >= 2:
             self.rec.log(
-                "world/trajectory/estimated",
-                self.rr.LineStrips3D([np.array(self._traj)], colors=[EST_COLOR], radii=[0.1]),
+                f"world/trajectory/estimated/{b:04d}",
+                self.rr.LineStrips3D([np.array(pts)], colors=[EST_COLOR], radii=[0.1]),
             )
 
     def log_map(

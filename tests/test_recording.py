@@ -20,7 +20,7 @@ EXPECTED = {
     "/world/camera/image": ("EncodedImage:blob",),
     "/world/camera/image/keypoints": ("Points2D:positions",),
     "/world/camera/image/matches": ("LineStrips2D:strips", "LineStrips2D:colors"),
-    "/world/trajectory/estimated": ("LineStrips3D:strips",),
+    "/world/trajectory/estimated/0000": ("LineStrips3D:strips",),
     "/world/trajectory/ground_truth": ("LineStrips3D:strips",),
     "/world/map_points/0000": ("Points3D:positions",),
     "/world/keyframes": ("Points3D:positions",),
@@ -133,3 +133,35 @@ def test_an_unused_recorder_that_cannot_open_raises_on_close(tmp_path, monkeypat
         rec.close()
     rec.log_pose(np.eye(4))  # disabled from then on: a no-op
     rec.close()
+
+
+def test_path_blocks_hold_the_whole_path_once_and_each_frame_logs_one(tmp_path, monkeypatch):
+    """The estimated path goes in blocks: the last value of every block, joined, is the
+    final trajectory, and no frame logs more than one block's positions."""
+    import rerun.chunk as rc
+
+    from ride_vo import recording
+    from ride_vo.datasets.conventions import read_tum
+
+    monkeypatch.setattr(recording, "TRAJECTORY_BLOCK", 3)  # several blocks on a short run
+    root, _ = make_sequence(tmp_path / "seq", n_frames=8)
+    track(open_sequence(root), TrackerConfig(features="orb", max_keypoints=800), tmp_path / "out")
+    last: dict[str, tuple[int, list]] = {}
+    longest = 0
+    for chunk in rc.RrdReader(str(tmp_path / "out" / "run.rrd")).stream().to_chunks():
+        path = str(chunk.entity_path)
+        if not path.startswith("/world/trajectory/estimated/"):
+            continue
+        batch = chunk.to_record_batch()
+        for frame, strips in zip(
+            batch.column("frame").to_pylist(), batch.column("LineStrips3D:strips").to_pylist()
+        ):
+            if strips is not None:
+                longest = max(longest, len(strips[0]))
+                if path not in last or frame >= last[path][0]:
+                    last[path] = (frame, strips[0])
+    assert len(last) >= 3 and longest <= 4, (sorted(last), longest)
+    blocks = [np.asarray(last[k][1], np.float64) for k in sorted(last)]
+    joined = np.concatenate([blocks[0]] + [b[1:] for b in blocks[1:]])  # each starts at the last
+    _, T = read_tum(tmp_path / "out" / "trajectory.txt")  # this rectification is the identity
+    np.testing.assert_allclose(joined, T[:, :3, 3], atol=1e-3)

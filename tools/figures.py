@@ -152,9 +152,13 @@ def render(path: Path, out: Path, frame: int | None = None) -> Path:
     gs = fig.add_gridspec(3, 2, width_ratios=[1, 1.1], height_ratios=[3, 1, 1])
     # 3D view
     ax3 = fig.add_subplot(gs[:, 0], projection="3d")
-    strips = _at(rows.get("/world/trajectory/estimated", []), frame, "LineStrips3D:strips")
-    if strips:
-        P = np.array(strips[0])
+    # the estimated path: one entity per block of positions (an older recording: one entity)
+    path = []
+    for p in sorted(p for p in rows if p.startswith("/world/trajectory/estimated")):
+        strips = _at(rows[p], frame, "LineStrips3D:strips")
+        path += list(strips[0]) if strips else []
+    if path:
+        P = np.array(path)
         ax3.plot(P[:, 0], P[:, 1], P[:, 2], color=(0, 0.63, 1), lw=2, label="estimated")
     gt = _at(rows.get("/world/trajectory/ground_truth", []), 10**12, "LineStrips3D:strips")
     if gt:
