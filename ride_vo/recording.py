@@ -13,7 +13,8 @@ Entity layout (all 3D in mm, the tracker's world = the first keyframe's left cam
   logs the block its position went into, a refinement the blocks from the first position
   it moved on;
   ``world/trajectory/ground_truth`` when the sequence has one (static, expressed in the
-  tracker's world by the first frame's pose); ``world/keyframes`` (Points3D).
+  tracker's world by the first frame's pose); ``world/keyframes/<block>`` (Points3D, the
+  keyframes' positions when made, in blocks of ``TRAJECTORY_BLOCK``).
 - ``world/map_points/<block>``: the map's points (Points3D), in blocks of 2,048
   consecutive landmarks (``0000``, ``0001``, ...): on each keyframe the blocks that its
   new points went into (as first measured), and at the last frame every block with the
@@ -232,11 +233,13 @@ class Recorder:
         )
         self._traj.append(T_wc[:3, 3].astype(np.float32))
         self._log_path(len(self._traj) - 1)
-        if is_keyframe:
+        if is_keyframe:  # in blocks too: a keyframe logs the block it went into
             self._kf_pos.append(T_wc[:3, 3].astype(np.float32))
+            B = TRAJECTORY_BLOCK
+            b = (len(self._kf_pos) - 1) // B
             self.rec.log(
-                "world/keyframes",
-                rr.Points3D(np.array(self._kf_pos), colors=[EST_COLOR], radii=[0.3]),
+                f"world/keyframes/{b:04d}",
+                rr.Points3D(np.array(self._kf_pos[b * B :]), colors=[EST_COLOR], radii=[0.3]),
             )
 
     def replace_trajectory(self, positions_mm: np.ndarray) -> None:

@@ -23,7 +23,7 @@ EXPECTED = {
     "/world/trajectory/estimated/0000": ("LineStrips3D:strips",),
     "/world/trajectory/ground_truth": ("LineStrips3D:strips",),
     "/world/map_points/0000": ("Points3D:positions",),
-    "/world/keyframes": ("Points3D:positions",),
+    "/world/keyframes/0000": ("Points3D:positions",),
     "/plots/inliers_and_matches/inliers": ("Scalars:scalars",),
     "/plots/time_ms/features": ("Scalars:scalars",),
     "/plots/time_ms/pose": ("Scalars:scalars",),
@@ -135,7 +135,7 @@ def test_an_unused_recorder_that_cannot_open_raises_on_close(tmp_path, monkeypat
     rec.close()
 
 
-def test_path_blocks_hold_the_whole_path_once_and_each_frame_logs_one(tmp_path, monkeypatch):
+def test_path_and_keyframe_blocks_hold_them_whole_and_each_frame_logs_one(tmp_path, monkeypatch):
     """The estimated path goes in blocks: the last value of every block, joined, is the
     final trajectory, and no frame logs more than one block's positions."""
     import rerun.chunk as rc
@@ -143,9 +143,10 @@ def test_path_blocks_hold_the_whole_path_once_and_each_frame_logs_one(tmp_path, 
     from ride_vo import recording
     from ride_vo.datasets.conventions import read_tum
 
-    monkeypatch.setattr(recording, "TRAJECTORY_BLOCK", 3)  # several blocks on a short run
+    monkeypatch.setattr(recording, "TRAJECTORY_BLOCK", 2)  # several blocks on a short run
     root, _ = make_sequence(tmp_path / "seq", n_frames=8)
-    track(open_sequence(root), TrackerConfig(features="orb", max_keypoints=800), tmp_path / "out")
+    cfg = TrackerConfig(features="orb", max_keypoints=800, kf_max_frames=2)  # keyframes often
+    track(open_sequence(root), cfg, tmp_path / "out")
     last: dict[str, tuple[int, list]] = {}
     longest = 0
     for chunk in rc.RrdReader(str(tmp_path / "out" / "run.rrd")).stream().to_chunks():
@@ -160,8 +161,22 @@ def test_path_blocks_hold_the_whole_path_once_and_each_frame_logs_one(tmp_path, 
                 longest = max(longest, len(strips[0]))
                 if path not in last or frame >= last[path][0]:
                     last[path] = (frame, strips[0])
-    assert len(last) >= 3 and longest <= 4, (sorted(last), longest)
+    assert len(last) >= 3 and longest <= 3, (sorted(last), longest)
     blocks = [np.asarray(last[k][1], np.float64) for k in sorted(last)]
     joined = np.concatenate([blocks[0]] + [b[1:] for b in blocks[1:]])  # each starts at the last
     _, T = read_tum(tmp_path / "out" / "trajectory.txt")  # this rectification is the identity
     np.testing.assert_allclose(joined, T[:, :3, 3], atol=1e-3)
+    # the keyframes in blocks of the same size, each logged with its first position
+    kf_last: dict[str, tuple[int, list]] = {}
+    for chunk in rc.RrdReader(str(tmp_path / "out" / "run.rrd")).stream().to_chunks():
+        path = str(chunk.entity_path)
+        if path.startswith("/world/keyframes/"):
+            batch = chunk.to_record_batch()
+            for frame, pts in zip(
+                batch.column("frame").to_pylist(), batch.column("Points3D:positions").to_pylist()
+            ):
+                if pts is not None and (path not in kf_last or frame >= kf_last[path][0]):
+                    kf_last[path] = (frame, pts)
+    n_kf = sum(len(v[1]) for v in kf_last.values())
+    assert len(kf_last) >= 2 and all(len(v[1]) <= 2 for v in kf_last.values())
+    assert n_kf == len(read_tum(tmp_path / "out" / "keyframes.txt")[0])

@@ -164,7 +164,9 @@ def render(path: Path, out: Path, frame: int | None = None) -> Path:
     if gt:
         G = np.array(gt[0])
         ax3.plot(G[:, 0], G[:, 1], G[:, 2], color=(1, 0.47, 0), lw=1.5, label="ground truth")
-    kfs = _at(rows.get("/world/keyframes", []), frame, "Points3D:positions")
+    kfs = []  # one entity per block of keyframes (an older recording: one entity)
+    for p in sorted(p for p in rows if p.startswith("/world/keyframes")):
+        kfs += _at(rows[p], frame, "Points3D:positions") or []
     if kfs:
         K = np.array(kfs)
         ax3.scatter(K[:, 0], K[:, 1], K[:, 2], color=(0, 0.4, 0.8), s=12, label="keyframes")
