@@ -93,10 +93,14 @@ def _not_available(name: str, issue: str):
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    # ride-vo's own messages from INFO up; other libraries' only from WARNING up (their INFO
+    # lines, e.g. numexpr's thread count when the recording's imports load it, would land
+    # in the middle of the progress bar); --verbose: everything from DEBUG up
     logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO,
+        level=logging.DEBUG if args.verbose else logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",
     )
+    logging.getLogger("ride_vo").setLevel(logging.DEBUG if args.verbose else logging.INFO)
     if args.command is None:
         parser.print_help()
         return 2

@@ -42,3 +42,19 @@ def test_bench_extract_names_an_unknown_network(tmp_path, capsys):
     rc = main(["bench", "extract", "--frames", str(tmp_path / "frames"), "--configs", "nosuch"])
     err = capsys.readouterr().err
     assert rc == 2 and "unknown network configuration(s) nosuch; choose from" in err
+
+
+def test_other_libraries_info_lines_stay_out_of_the_console():
+    """ride-vo's own INFO messages show (DEBUG with --verbose); other libraries' only from
+    WARNING up, so that their INFO lines do not land in the progress bar."""
+    code = (
+        "import logging; from ride_vo.cli import main; main(%r); "
+        "print(logging.getLogger('numexpr.utils').isEnabledFor(logging.INFO), "
+        "logging.getLogger('ride_vo.tracking').isEnabledFor(logging.INFO), "
+        "logging.getLogger('ride_vo.tracking').isEnabledFor(logging.DEBUG))"
+    )
+    for argv, expected in (([], "False True False"), (["-v"], "True True True")):
+        out = subprocess.run(
+            [sys.executable, "-c", code % (argv,)], capture_output=True, text=True, check=True
+        )
+        assert out.stdout.strip().splitlines()[-1] == expected, out.stdout

@@ -190,6 +190,7 @@ def main(args: argparse.Namespace) -> int:
 
     if args.quiet:
         logging.getLogger().setLevel(logging.WARNING)
+        logging.getLogger("ride_vo").setLevel(logging.WARNING)
     path = Path(args.sequence) if args.sequence else default_sample()
     if detect_format(path) == "mono":
         raise InputError(f"{path}: {MONO_REFUSED}")
