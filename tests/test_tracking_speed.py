@@ -306,7 +306,7 @@ def test_a_slow_opening_recorder_holds_the_same_rows_and_frames_wait_for_it(
     scene, tmp_path, monkeypatch
 ):
     """While run.rrd is still opening on its thread, frames wait in the recording observer
-    (at most QUEUE_FRAMES, then the tracker waits) and go out in order once it is open."""
+    (at most OPENING_FRAMES, then the tracker waits) and go out in order once it is open."""
     import threading
 
     from ride_vo.recording import Recorder
@@ -326,16 +326,17 @@ def test_a_slow_opening_recorder_holds_the_same_rows_and_frames_wait_for_it(
 
     def spy(self, calls):
         waited.append(len(self._pending))
-        if len(self._pending) == RecordingObserver.QUEUE_FRAMES:
+        if len(self._pending) == RecordingObserver.OPENING_FRAMES:
             gate.set()  # the next frame would make the tracker wait: let the opening finish
         submit(self, calls)
 
     monkeypatch.setattr(Recorder, "_open", slow_open)
     monkeypatch.setattr(RecordingObserver, "_submit", spy)
+    monkeypatch.setattr(RecordingObserver, "OPENING_FRAMES", 4)  # fewer than the run's frames
     res = track(open_sequence(scene), cfg, tmp_path / "slow")
     assert res.summary["recording_error"] is None
-    assert waited[: RecordingObserver.QUEUE_FRAMES + 1] == list(
-        range(RecordingObserver.QUEUE_FRAMES + 1)
+    assert waited[: RecordingObserver.OPENING_FRAMES + 1] == list(
+        range(RecordingObserver.OPENING_FRAMES + 1)
     )
     a, b = (_rrd_rows(tmp_path / d / outputs.RECORDING) for d in ("prompt", "slow"))
     assert "/world/camera/image/matches" in a and a == b

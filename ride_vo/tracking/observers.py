@@ -75,6 +75,9 @@ class RecordingObserver:
     the viewer shows the whole map at every frame."""
 
     QUEUE_FRAMES = 4
+    # frames that may wait here while run.rrd is still opening on the recorder's thread (about
+    # a second: rerun's import and blueprint); ORB tracks ~10 a second
+    OPENING_FRAMES = 16
     MAP_BLOCK = 2048
 
     def __init__(
@@ -165,10 +168,10 @@ class RecordingObserver:
         if self._jobs is not None:
             self._jobs.put(calls)
             return
-        # while the recorder is still opening (on its thread), up to QUEUE_FRAMES frames
+        # while the recorder is still opening (on its thread), up to OPENING_FRAMES frames
         # wait here instead of the tracker; then they go out in order, before this one
         self._pending.append(calls)
-        if len(self._pending) <= self.QUEUE_FRAMES and not _ready(self.rec):
+        if len(self._pending) <= self.OPENING_FRAMES and not _ready(self.rec):
             return
         pending, self._pending = self._pending, []
         for c in pending:
