@@ -30,6 +30,29 @@ EXPECTED = {
 }
 
 
+def _rows_by_entity(rrd, prefix: str, column: str) -> dict[str, list[tuple[int, list]]]:
+    """Every logged value of ``column`` per entity under ``prefix``: [(frame, value)], in
+    file order."""
+    import rerun.chunk as rc
+
+    out: dict[str, list[tuple[int, list]]] = {}
+    for chunk in rc.RrdReader(str(rrd)).stream().to_chunks():
+        path = str(chunk.entity_path)
+        if path.startswith(prefix):
+            batch = chunk.to_record_batch()
+            for frame, v in zip(
+                batch.column("frame").to_pylist(), batch.column(column).to_pylist()
+            ):
+                if v is not None:
+                    out.setdefault(path, []).append((frame, v))
+    return out
+
+
+def _last_values(rows: dict[str, list[tuple[int, list]]]) -> dict[str, list]:
+    """The value each entity holds at the end: its latest frame's (the later row on ties)."""
+    return {p: max(enumerate(r), key=lambda t: (t[1][0], t[0]))[1][1] for p, r in rows.items()}
+
+
 def test_tracker_recording_has_every_entity(tmp_path):
     root, _ = make_sequence(tmp_path / "seq", n_frames=4)
     track(open_sequence(root), TrackerConfig(features="orb", max_keypoints=800), tmp_path / "out")
@@ -74,27 +97,17 @@ def test_map_blocks_hold_the_whole_map_once(tmp_path, monkeypatch):
     once, however many keyframes saw it."""
     import json
 
-    import rerun.chunk as rc
-
     from ride_vo.tracking.observers import RecordingObserver
 
     monkeypatch.setattr(RecordingObserver, "MAP_BLOCK", 64)  # several blocks on a short run
     root, _ = make_sequence(tmp_path / "seq", n_frames=6)
     track(open_sequence(root), TrackerConfig(features="orb", max_keypoints=800), tmp_path / "out")
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
-    last: dict[str, tuple[int, list]] = {}  # entity -> (frame, points)
-    for chunk in rc.RrdReader(str(tmp_path / "out" / "run.rrd")).stream().to_chunks():
-        path = str(chunk.entity_path)
-        if not path.startswith("/world/map_points/"):
-            continue
-        batch = chunk.to_record_batch()
-        for frame, pts in zip(
-            batch.column("frame").to_pylist(), batch.column("Points3D:positions").to_pylist()
-        ):
-            if pts is not None and (path not in last or frame >= last[path][0]):
-                last[path] = (frame, pts)
+    last = _last_values(
+        _rows_by_entity(tmp_path / "out" / "run.rrd", "/world/map_points/", "Points3D:positions")
+    )
     assert len(last) > 2, sorted(last)
-    P = np.concatenate([np.asarray(last[k][1], np.float64) for k in sorted(last)])
+    P = np.concatenate([np.asarray(last[k], np.float64) for k in sorted(last)])
     assert len(P) == summary["map_points"] > 100
     # the refined map as points.ply has it (this sequence's rectification is the identity)
     np.testing.assert_allclose(P, read_ply_points(tmp_path / "out" / "points.ply"), atol=1e-3)
@@ -138,7 +151,6 @@ def test_an_unused_recorder_that_cannot_open_raises_on_close(tmp_path, monkeypat
 def test_path_and_keyframe_blocks_hold_them_whole_and_each_frame_logs_one(tmp_path, monkeypatch):
     """The estimated path goes in blocks: the last value of every block, joined, is the
     final trajectory, and no frame logs more than one block's positions."""
-    import rerun.chunk as rc
 
     from ride_vo import recording
     from ride_vo.datasets.conventions import read_tum
@@ -147,36 +159,17 @@ def test_path_and_keyframe_blocks_hold_them_whole_and_each_frame_logs_one(tmp_pa
     root, _ = make_sequence(tmp_path / "seq", n_frames=8)
     cfg = TrackerConfig(features="orb", max_keypoints=800, kf_max_frames=2)  # keyframes often
     track(open_sequence(root), cfg, tmp_path / "out")
-    last: dict[str, tuple[int, list]] = {}
-    longest = 0
-    for chunk in rc.RrdReader(str(tmp_path / "out" / "run.rrd")).stream().to_chunks():
-        path = str(chunk.entity_path)
-        if not path.startswith("/world/trajectory/estimated/"):
-            continue
-        batch = chunk.to_record_batch()
-        for frame, strips in zip(
-            batch.column("frame").to_pylist(), batch.column("LineStrips3D:strips").to_pylist()
-        ):
-            if strips is not None:
-                longest = max(longest, len(strips[0]))
-                if path not in last or frame >= last[path][0]:
-                    last[path] = (frame, strips[0])
+    rrd = tmp_path / "out" / "run.rrd"
+    rows = _rows_by_entity(rrd, "/world/trajectory/estimated/", "LineStrips3D:strips")
+    longest = max(len(strips[0]) for r in rows.values() for _, strips in r)
+    last = {k: strips[0] for k, strips in _last_values(rows).items()}
     assert len(last) >= 3 and longest <= 3, (sorted(last), longest)
-    blocks = [np.asarray(last[k][1], np.float64) for k in sorted(last)]
+    blocks = [np.asarray(last[k], np.float64) for k in sorted(last)]
     joined = np.concatenate([blocks[0]] + [b[1:] for b in blocks[1:]])  # each starts at the last
     _, T = read_tum(tmp_path / "out" / "trajectory.txt")  # this rectification is the identity
     np.testing.assert_allclose(joined, T[:, :3, 3], atol=1e-3)
     # the keyframes in blocks of the same size, each logged with its first position
-    kf_last: dict[str, tuple[int, list]] = {}
-    for chunk in rc.RrdReader(str(tmp_path / "out" / "run.rrd")).stream().to_chunks():
-        path = str(chunk.entity_path)
-        if path.startswith("/world/keyframes/"):
-            batch = chunk.to_record_batch()
-            for frame, pts in zip(
-                batch.column("frame").to_pylist(), batch.column("Points3D:positions").to_pylist()
-            ):
-                if pts is not None and (path not in kf_last or frame >= kf_last[path][0]):
-                    kf_last[path] = (frame, pts)
-    n_kf = sum(len(v[1]) for v in kf_last.values())
-    assert len(kf_last) >= 2 and all(len(v[1]) <= 2 for v in kf_last.values())
+    kf_last = _last_values(_rows_by_entity(rrd, "/world/keyframes/", "Points3D:positions"))
+    n_kf = sum(len(v) for v in kf_last.values())
+    assert len(kf_last) >= 2 and all(len(v) <= 2 for v in kf_last.values())
     assert n_kf == len(read_tum(tmp_path / "out" / "keyframes.txt")[0])

@@ -154,12 +154,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--markdown", default=None, help="also write the table as Markdown here")
 
 
-def _settings(items: list[str]) -> dict:
-    from ride_vo.tracking.config import parse_settings
-
-    return parse_settings(items, flag="bench run: --set")
-
-
 def bench_one(
     seq,
     features: str,
@@ -292,7 +286,7 @@ def main(args: argparse.Namespace) -> int:
     seq = open_sequence(args.sequence, ground_truth=args.ground_truth)
     from ride_vo.tracking.config import TrackerConfig, parse_settings
 
-    settings = _settings(args.set)
+    settings = parse_settings(args.set, flag="bench run: --set")
     against = parse_settings(args.against, flag="bench run: --against")
     if against:  # the current tree's names, types and ranges, before any run
         TrackerConfig.from_dict({**settings, **against})

@@ -60,9 +60,8 @@ def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
 
     M = np.eye(4)
     M[:3, :3] = np.asarray(R, dtype=np.float64)
-    w, x, y, z = tf.quaternion_from_matrix(M)  # the eigenvector method, w >= 0
-    q = np.array([x, y, z, w]) / np.linalg.norm([x, y, z, w])
-    return -q if q[3] < 0 else q
+    w, x, y, z = tf.quaternion_from_matrix(M)  # a unit eigenvector, sign chosen for w >= 0
+    return np.array([x, y, z, w])
 
 
 def pose_to_tum_row(T_wc: np.ndarray, scale: float = 1.0) -> np.ndarray:

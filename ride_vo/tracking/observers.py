@@ -171,17 +171,19 @@ class RecordingObserver:
         # while the recorder is still opening (on its thread), up to OPENING_FRAMES frames
         # wait here instead of the tracker; then they go out in order, before this one
         self._pending.append(calls)
-        if len(self._pending) <= self.OPENING_FRAMES and not _ready(self.rec):
+        if len(self._pending) <= self.OPENING_FRAMES and not self.rec.ready():
             return
+        self._drain()
+
+    def _drain(self) -> None:
+        """Log the frames waiting for the opening, in order (waits for it if need be)."""
         pending, self._pending = self._pending, []
         for c in pending:
             self._apply_safely(c)
 
     def flush(self) -> None:
         """Wait until every frame handed over so far is logged."""
-        pending, self._pending = self._pending, []
-        for c in pending:
-            self._apply_safely(c)
+        self._drain()
         if self._worker is not None:
             assert self._jobs is not None
             self._jobs.put(None)
@@ -202,12 +204,6 @@ class RecordingObserver:
             if not self.failed:
                 self.failed = f"{type(e).__name__}: {e}"
                 log.warning("recording could not be finished: %s", self.failed)
-
-
-def _ready(recorder: Any) -> bool:
-    """Whether ``recorder`` takes calls without waiting (one without ``ready`` always does)."""
-    ready = getattr(recorder, "ready", None)
-    return True if ready is None else bool(ready())
 
 
 class OutputWriter:
