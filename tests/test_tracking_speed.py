@@ -4,6 +4,7 @@ run, the time per stage accounts for the whole wall time, the device choice, int
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from dataclasses import replace
 
@@ -224,8 +225,9 @@ def test_learned_extractor_threads_do_not_spin(tmp_path):
 
 
 def test_onnx_threads_setting_reaches_the_extractor_session(tmp_path):
-    """``onnx_threads`` sets onnxruntime's intra-op threads, sleeping or spinning; 0 keeps
-    onnxruntime's default; a negative count is an input error."""
+    """``onnx_threads`` sets onnxruntime's intra-op threads, sleeping or spinning; 0 (auto)
+    gives one more than the cores while frames are prefetched and onnxruntime's default
+    when extraction is sequential; a negative count is an input error."""
     from ride_vo.features import default_model_path
     from ride_vo.tracker import Tracker
 
@@ -237,6 +239,9 @@ def test_onnx_threads_setting_reaches_the_extractor_session(tmp_path):
         t = Tracker(open_sequence(root), cfg, tmp_path / f"s{spin}")
         assert t.extractor.session.get_session_options().intra_op_num_threads == 1
     t = Tracker(open_sequence(root), TrackerConfig(features="ride-t", record=False), tmp_path / "d")
+    assert t.extractor.session.get_session_options().intra_op_num_threads == os.cpu_count() + 1
+    cfg = TrackerConfig(features="ride-t", record=False, prefetch_frames=0)
+    t = Tracker(open_sequence(root), cfg, tmp_path / "q")
     assert t.extractor.session.get_session_options().intra_op_num_threads == 0
     with pytest.raises(InputError, match="onnx_threads"):
         Tracker(

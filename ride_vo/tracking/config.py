@@ -103,8 +103,8 @@ class TrackerConfig:
     # onnxruntime's threads busy-wait for work between runs (its default); off, they sleep
     # and leave the core to tracking
     onnx_spinning: bool = False
-    # onnxruntime intra-op threads of the learned extractor (0: onnxruntime's default, one
-    # per physical core)
+    # onnxruntime intra-op threads of the learned extractor (0: auto, one more than the
+    # cores while frames are prefetched, onnxruntime's default of one per core otherwise)
     onnx_threads: int = 0
     # learned features: fp32, int8 (<name>.int8.onnx from `ride-vo export --int8`), or auto
     # (the default: int8 on the CPU where that file exists and was made from these exact

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 from typing import Any
 
 from ride_vo.errors import InputError
@@ -122,10 +123,19 @@ def extractor_options(cfg: TrackerConfig, name: str, size: int | None) -> dict[s
 
 
 def onnx_threads(cfg: TrackerConfig) -> int:
-    """The learned extractor's onnxruntime intra-op threads (0: onnxruntime's default)."""
+    """The learned extractor's onnxruntime intra-op threads: ``cfg.onnx_threads``, or with 0
+    (auto, the default) one more than the cores while frames are prefetched (the extractor
+    then shares the cores with the tracking thread, and onnxruntime's finer split of each
+    convolution over more threads lets the core that tracking leaves free take more of it:
+    on the 2-core AVX2 machine 3 threads gave ride-p and ride-t at 320 px more frames/s
+    than 2 in 9 of 10 paired rounds, up to 11 %, with identical outputs; docs/benchmarks/tracker.md,
+    "The extractor's threads beside the tracking thread"), and onnxruntime's default (one
+    per core) when extraction runs sequentially."""
     threads = int(getattr(cfg, "onnx_threads", 0) or 0)
     if threads < 0:
-        raise InputError(f"onnx_threads {threads}: must be >= 0 (0: onnxruntime's default)")
+        raise InputError(f"onnx_threads {threads}: must be >= 0 (0: auto)")
+    if threads == 0 and int(getattr(cfg, "prefetch_frames", 0) or 0) > 0:
+        threads = (os.cpu_count() or 1) + 1
     return threads
 
 

@@ -133,6 +133,7 @@ def build_summary(t: Any, final: bool) -> dict[str, Any]:
             "device": t.device,
             "precision": t.precision or None,
             "alignment": t.alignment or None,
+            "onnx_threads": t.onnx_threads or None,
         },
         "frames_processed": n,
         "frames_posed": len(stamps),

@@ -94,6 +94,9 @@ class Tracker:
         self.device = "cuda" if extraction.use_gpu(cfg.device) else "cpu"
         self.precision = extraction.resolve_precision(cfg, self.feat_name)
         self.alignment = extraction.resolve_alignment(cfg, self.feat_name)
+        # the learned extractor's onnxruntime intra-op threads (0: onnxruntime's default)
+        learned = self.feat_name in features.LEARNED
+        self.onnx_threads = extraction.onnx_threads(cfg) if learned else 0
         opts = extraction.extractor_options(cfg, self.feat_name, self.input_size)
         self.extractor = features.load_extractor(self.feat_name, **opts)
         extraction.quiet_session(self.extractor, cfg)
