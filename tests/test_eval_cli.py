@@ -325,6 +325,36 @@ def test_nms_radius_reaches_the_learned_extractors_only(tmp_path, capsys):
     assert rc != 0 and "--nms-radius -1" in err and "Traceback" not in err
 
 
+def test_subpixel_reaches_the_learned_extractors_only():
+    """--subpixel (the tracker's sub-pixel keypoints) on the learned methods, not on SIFT:
+    the same keypoints as without it, moved by less than a network pixel, some off the grid."""
+    import argparse
+
+    from ride_vo.commands.eval import _learned_options, _match_desc
+    from ride_vo.eval.methods import expand_methods
+
+    def methods(subpixel):
+        args = argparse.Namespace(
+            alignment=["argmax"], input_size=320, subpixel=subpixel, threads=1
+        )
+        return {m.name: m for m in _learned_options(
+            expand_methods(["ride-t", "sift"], ["mnn"], False, max_keypoints=50), args
+        )}  # fmt: skip
+
+    on, off = methods(True), methods(False)
+    assert on["ride-t"].extractor().subpixel and not off["ride-t"].extractor().subpixel
+    assert "subpixel" not in on["sift"].options
+    img = cv2.resize(_texture(0), (320, 240))
+    a, b = off["ride-t"].extractor()(img), on["ride-t"].extractor()(img)
+    assert len(a.keypoints) == len(b.keypoints) > 10
+    shift = np.abs(b.keypoints - a.keypoints)
+    assert shift.max() <= 0.5 + 1e-6 and (shift > 1e-3).any()
+    args = argparse.Namespace(
+        max_keypoints=50, ratio=None, ds_temperature=None, ds_threshold=None, subpixel=True
+    )
+    assert "sub-pixel keypoints" in _match_desc(args)
+
+
 def test_input_scale_keeps_one_content_scale_across_canvas_sizes(tmp_path, capsys):
     """--input-scale resizes every image by one factor (a rolled copy on its grown canvas
     keeps the source's scale, where --input-size shrinks it); on the source image it is the

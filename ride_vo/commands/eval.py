@@ -78,6 +78,12 @@ def _methods_args(p: argparse.ArgumentParser, features: list[str], matchers: lis
         "(default 0, none, as in SiLK and the paper; the tracker uses 2)",
     )
     p.add_argument(
+        "--subpixel",
+        action="store_true",
+        help="learned extractors: refine each keypoint to sub-pixel precision on the score map "
+        "(a parabola through each axis' neighbours, the tracker's subpixel setting)",
+    )
+    p.add_argument(
         "--threads",
         type=int,
         help="learned extractors: onnxruntime intra-op threads (default: $RIDE_VO_THREADS, "
@@ -243,7 +249,7 @@ def _methods(args):
 
 
 def _learned_options(ms: list, args) -> list:
-    """--alignment, --input-size or --input-scale, and --nms-radius on the learned methods (classical
+    """--alignment, --input-size or --input-scale, --nms-radius and --subpixel on the learned methods (classical
     ones pass as they are);
     one copy of each learned method per alignment mode, the copies sharing a NetworkCache
     (one network pass per image for all the modes)."""
@@ -287,6 +293,8 @@ def _learned_options(ms: list, args) -> list:
                 opts["input_scale"] = scale
             if nms:
                 opts["nms_radius"] = nms
+            if getattr(args, "subpixel", False):
+                opts["subpixel"] = True
             if threads is not None:
                 opts["threads"] = threads
             tag = ""
@@ -316,6 +324,7 @@ def _match_desc(args) -> str:
         f"{f' after NMS radius {nms} (learned)' if nms else ''}; matching: MNN, ratio test {r:g}, "
         f"dual-softmax temperature {t:g} threshold {th:g}; learned: "
         f"{learned_input}, "
+        f"{'sub-pixel keypoints, ' if getattr(args, 'subpixel', False) else ''}"
         f"alignment {' and '.join(getattr(args, 'alignment', None) or ['argmax'])}"
     )
 
