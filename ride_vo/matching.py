@@ -30,6 +30,10 @@ from ride_vo.features.base import Features
 
 METHODS = ("mnn", "ratio", "dual_softmax")
 DEFAULT_BLOCK_ELEMENTS = 1 << 23
+# binary descriptors: blocks of ~4 MB of int32 products (524 rows against 2,000), which the
+# row and column reductions read from cache: ~10 % less CPU per 2,000 x 2,000 ORB call than
+# one block on the 2-core AVX2 machine (17 against 19 ms), the same matches
+HAMMING_BLOCK_ELEMENTS = 1 << 20
 
 __all__ = [
     "METHODS",
@@ -134,8 +138,10 @@ def _hamming_knn(
     columns: bool = False,
     block_elements: int | None = None,
 ) -> Any:
-    """:func:`ride_vo.hamming.knn` with this module's row blocks."""
-    return hamming.knn(d0, d1, k, columns, rows_per_block=_rows_per_block(len(d1), block_elements))
+    """:func:`ride_vo.hamming.knn` in row blocks of ``block_elements`` products
+    (default :data:`HAMMING_BLOCK_ELEMENTS`)."""
+    per = _rows_per_block(len(d1), block_elements or HAMMING_BLOCK_ELEMENTS)
+    return hamming.knn(d0, d1, k, columns, rows_per_block=per)
 
 
 def _is_binary(d0: np.ndarray, d1: np.ndarray) -> bool:
