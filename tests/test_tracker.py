@@ -364,7 +364,7 @@ def test_yaml_config_and_monocular_sequence_is_a_clear_error(tmp_path):
         track(seq, TrackerConfig(features="orb", record=False), tmp_path / "out")
 
 
-def test_nms_radius_reaches_learned_extractors_only(tmp_path, monkeypatch):
+def test_nms_radius_and_subpixel_reach_learned_extractors_only(tmp_path, monkeypatch):
     import ride_vo.features as features
     from ride_vo.tracker import Tracker
 
@@ -381,10 +381,14 @@ def test_nms_radius_reaches_learned_extractors_only(tmp_path, monkeypatch):
     Tracker(seq, TrackerConfig(features="ride-t", record=False), tmp_path / "a")
     assert seen["ride-t"]["nms_radius"] == TrackerConfig().nms_radius == 2
     assert seen["ride-t"]["input_size"] == 320
+    assert seen["ride-t"]["subpixel"] is True and TrackerConfig().subpixel  # the default
     Tracker(seq, TrackerConfig(features="silk-t", nms_radius=0, record=False), tmp_path / "b")
     assert "nms_radius" not in seen["silk-t"]
+    Tracker(seq, TrackerConfig(features="ride-t", subpixel=False, record=False), tmp_path / "d")
+    assert "subpixel" not in seen["ride-t"]
     Tracker(seq, TrackerConfig(features="sift", record=False), tmp_path / "c")
     assert "nms_radius" not in seen["sift"] and "input_size" not in seen["sift"]
+    assert "subpixel" not in seen["sift"]
 
 
 def test_auto_features_follow_the_machine(tmp_path, monkeypatch):

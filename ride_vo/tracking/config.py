@@ -22,10 +22,12 @@ class TrackerConfig:
     # ride-t (2,100 it) at 320 px: synth_gentle 0:40 SE(3) ATE 0.656 mm at 0 -> 0.256 at 2;
     # SCARED d9 0:100 Sim(3) 0.254 -> 0.188 (4: 0.353, too few points), SE(3) 0.343 -> 0.441
     nms_radius: int = 2
-    # learned features: parabola refinement of keypoints on the score map. Off: with ride-t
-    # (2,100 it, 320 px, NMS 2) it helped synth_gentle 0:40 (SE(3) 0.256 -> 0.129 mm) but not
-    # SCARED d9 0:100 (Sim(3) 0.188 -> 0.231 mm, SE(3) 0.441 -> 0.482)
-    subpixel: bool = False
+    # learned features: parabola refinement of keypoints on the score map (at most half a
+    # network pixel; the same keypoints and matches). On: over the nine SCARED d9 samples at
+    # three RANSAC seeds (27 runs, 320 px) Sim(3) ATE 0.77x SIFT's against 0.86x without it
+    # for ride-p (SE(3) 0.74x against 0.73x) and 0.81x against 0.87x for ride-t (SE(3) 0.77x
+    # against 0.83x), 10 % more PnP inliers (docs/benchmarks/tracker.md, "Sub-pixel keypoints")
+    subpixel: bool = True
     # learned features: group alignment, argmax (roll by the orientation histogram's argmax)
     # | continuous (fractional shift by its first circular harmonic) | peak (fractional shift by
     # the argmax refined by a parabola through its neighbours), see docs/RESULTS.md 1a; auto:
