@@ -33,6 +33,40 @@ def test_dual_softmax_blocks_match_dense_and_gradients(method):
         assert a.abs().sum() > 0
 
 
+def _fused(da, db, ia, ib, block):
+    a, b = da.clone().requires_grad_(), db.clone().requires_grad_()
+    loss, nn_ab, nn_ba = losses.description_loss(a, b, ia, ib, 20.0, block=block)
+    loss.backward()
+    return loss.detach(), nn_ab, nn_ba, a.grad, b.grad
+
+
+def _unit(g, n, d=8):
+    return torch.nn.functional.normalize(torch.randn(n, d, generator=g), dim=1)
+
+
+def test_fused_dual_softmax_work_buffers_leave_no_trace_between_calls():
+    """The fused loss computes its blocks into reused buffers: a call's results must not
+    point into them (a later call of another size leaves them unchanged), and the same
+    inputs give the same bits whatever ran in between."""
+    g = torch.Generator().manual_seed(1)
+    da, db = _unit(g, 53, 8), _unit(g, 41, 8)
+    db[7] = db[2]  # a tie: the first index must win in both directions
+    ia, ib = torch.tensor([0, 9, 52, 17]), torch.tensor([2, 40, 7, 0])
+    first = _fused(da, db, ia, ib, block=16)
+    kept = [t.clone() for t in first]
+    big_a, big_b = _unit(g, 90, 8), _unit(g, 77, 8)
+    _fused(big_a, big_b, torch.tensor([1, 2]), torch.tensor([3, 4]), block=64)
+    for t, k in zip(first, kept):
+        assert torch.equal(t, k)
+    again = _fused(da, db, ia, ib, block=16)
+    for t, k in zip(again, kept):
+        assert torch.equal(t, k)
+    s = da @ db.t() * 20
+    assert torch.equal(first[1], s.argmax(1)) and torch.equal(first[2], s.argmax(0))
+    _, nn_ab, nn_ba = losses.description_loss(da, db, ia, ib, 20.0, block=16, method="checkpoint")
+    assert torch.equal(first[1], nn_ab) and torch.equal(first[2], nn_ba)
+
+
 def test_cycle_labels():
     ia = torch.tensor([0, 1, 2])
     ib = torch.tensor([2, 1, 0])

@@ -137,12 +137,33 @@ def _block_stats(da: torch.Tensor, db: torch.Tensor, inv_temp: float):
     return torch.logsumexp(s, dim=1), torch.logsumexp(s, dim=0), amax, vmax, imax
 
 
+_SCRATCH: dict[tuple, torch.Tensor] = {}
+
+
+def _scratch(slot: str, rows: int, cols: int, like: torch.Tensor) -> torch.Tensor:
+    """A reusable [rows, cols] work buffer (contents undefined) of ``like``'s dtype and device.
+
+    The dual-softmax blocks are tens of MB each: on the CPU a fresh tensor of that size
+    comes from ``mmap`` and is paged in on first touch, which cost more than the arithmetic
+    (an elementwise pass over 2,048 x 4,096 floats: ~30-50 ms fresh against 2-12 ms into a
+    kept buffer). The buffers are scratch only: nothing returned or saved for backward
+    points into them."""
+    key = (slot, like.device, like.dtype)
+    buf = _SCRATCH.get(key)
+    if buf is None or buf.numel() < rows * cols:
+        buf = torch.empty(rows * cols, dtype=like.dtype, device=like.device)
+        _SCRATCH[key] = buf
+    return buf[: rows * cols].view(rows, cols)
+
+
 class _FusedDualSoftmaxLSE(torch.autograd.Function):
     """Row/column log-sum-exp of S = da db^T * t in row blocks, S recomputed in backward.
 
     The same memory bound as checkpointing each block, with fewer passes over S: the
     forward keeps no block; the backward rebuilds each block once and forms
-    dL/dS = g_row * softmax_rows(S) + g_col * softmax_cols(S) from the saved LSEs.
+    dL/dS = g_row * softmax_rows(S) + g_col * softmax_cols(S) from the saved LSEs. Each
+    block is computed into reused work buffers (:func:`_scratch`), with the same operations
+    as the plain expressions, so the results are the same to the bit.
     """
 
     @staticmethod
@@ -150,13 +171,22 @@ class _FusedDualSoftmaxLSE(torch.autograd.Function):
         row_parts, col_parts, nn_ab = [], [], []
         best_v = torch.full((db.shape[0],), -float("inf"), device=db.device, dtype=da.dtype)
         nn_ba = torch.zeros(db.shape[0], dtype=torch.long, device=db.device)
+        nb = db.shape[0]
         for i in range(0, da.shape[0], block):
-            s = (da[i : i + block] @ db.t()) * inv_temp
-            vmax, imax = s.max(dim=0)  # column maxima: B's best A within the block
+            n = min(block, da.shape[0] - i)
+            s = torch.mm(da[i : i + n], db.t(), out=_scratch("s", n, nb, da)).mul_(inv_temp)
+            # column maxima (B's best A within the block) as row maxima of S^T: the same
+            # values and first-index ties as s.max(dim=0), several times faster on the CPU
+            st = _scratch("t", nb, n, da)
+            st.copy_(s.t())
+            vmax, imax = st.max(dim=1)
             rmax, ramax = s.max(dim=1)  # row maxima: A's best B
             nn_ab.append(ramax)
-            row_parts.append(rmax + torch.exp(s - rmax[:, None]).sum(1).log())
-            col_parts.append(vmax + torch.exp(s - vmax[None, :]).sum(0).log())
+            e = _scratch("e", n, nb, da)
+            torch.sub(s, rmax[:, None], out=e)
+            row_parts.append(rmax + e.exp_().sum(1).log())
+            torch.sub(s, vmax[None, :], out=e)
+            col_parts.append(vmax + e.exp_().sum(0).log())
             better = vmax > best_v
             best_v = torch.where(better, vmax, best_v)
             nn_ba = torch.where(better, imax + i, nn_ba)
@@ -178,12 +208,16 @@ class _FusedDualSoftmaxLSE(torch.autograd.Function):
             g_col = torch.zeros_like(col_lse)
         grad_a = torch.empty_like(da)
         grad_b = torch.zeros_like(db)
+        nb = db.shape[0]
         for i in range(0, da.shape[0], block):
-            a = da[i : i + block]
-            s = (a @ db.t()) * t
-            gs = torch.exp(s - row_lse[i : i + block, None]).mul_(g_row[i : i + block, None])
-            gs.add_(torch.exp_(s.sub_(col_lse[None, :])).mul_(g_col[None, :]))
-            grad_a[i : i + block] = (gs @ db) * t
+            n = min(block, da.shape[0] - i)
+            a = da[i : i + n]
+            s = torch.mm(a, db.t(), out=_scratch("s", n, nb, da)).mul_(t)
+            gs = _scratch("e", n, nb, da)
+            torch.sub(s, row_lse[i : i + n, None], out=gs)
+            gs.exp_().mul_(g_row[i : i + n, None])
+            gs.add_(s.sub_(col_lse[None, :]).exp_().mul_(g_col[None, :]))
+            grad_a[i : i + n] = (gs @ db) * t
             grad_b.addmm_(gs.t(), a, alpha=t)
         return grad_a, grad_b, None, None
 
