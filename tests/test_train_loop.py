@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import socket
@@ -362,3 +363,75 @@ def test_a_log_from_an_older_trainer_is_widened_not_misaligned(tmp_path: Path):
     rows = list(csv.DictReader(log.open()))
     assert rows[0]["loss"] == "5.0" and rows[0]["lr"] == ""
     assert rows[1]["loss"] == "4.0" and rows[1]["lr"] == "1e-4"
+
+
+def test_bench_train_step_finds_the_same_losses_in_the_same_tree(tmp_path: Path):
+    """tools/bench_train_step.py: both arms load the state and take the same steps; the
+    repository as its own baseline must give the same losses, bit for bit."""
+    from ride_vo.cli import main
+
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(folder / f"f{i}.png"), texture(i))
+    out = tmp_path / "run"
+    assert (
+        main(
+            [
+                "train",
+                "--config",
+                "ride-tiny",
+                "--data",
+                str(folder),
+                "--out",
+                str(out),
+                "--crop-size",
+                str(CROP),
+                "--batch",
+                "1",
+                "--val-every",
+                "0",
+                "--no-progress",
+                "--holdout-every",
+                "0",
+                "--block",
+                "128",
+                "--iterations",
+                "2",
+            ]
+        )  # fmt: skip
+        == 0
+    )
+    root = Path(__file__).resolve().parents[1]
+    report = tmp_path / "bench.json"
+    r = subprocess.run(
+        [
+            sys.executable,
+            str(root / "tools" / "bench_train_step.py"),
+            str(out / "last.pt"),
+            "--baseline",
+            str(root),
+            "--steps",
+            "2",
+            "--rounds",
+            "1",
+            "--data",
+            str(folder),
+            "--work",
+            str(tmp_path / "work"),
+            "--json",
+            str(report),
+        ],  # fmt: skip
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "bit for bit: yes" in r.stdout
+    res = json.loads(report.read_text())
+    assert res["same_losses"] is True
+    assert len(res["losses"]["current"]) == 2 and all(
+        math.isfinite(v) for v in res["losses"]["current"]
+    )
+    assert {row["tree"] for row in res["rows"]} == {"current", "baseline"}

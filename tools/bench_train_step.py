@@ -32,7 +32,7 @@ TRAIN_DATA = [  # tools/train.sh's sources
 ]
 
 
-def worker(state: str, steps: int, data: list[str]) -> None:
+def worker(state: str, steps: int, data: list[str], work: Path) -> None:
     """Run ``steps`` training steps from ``state``; print JSON {seconds, losses}."""
     import time
 
@@ -49,7 +49,7 @@ def worker(state: str, steps: int, data: list[str]) -> None:
     kw.update(threads=1, val_pairs=0, progress=False, precision="fp32")
     pre = Preprocess(crop="auto", max_side=480)
     train = [split_holdout(load_source(parse_source(s), pre), 10)[0] for s in data]
-    out_dir = Path("runs/bench_train_step") / str(os.getpid())
+    out_dir = work / str(os.getpid())
     t = Trainer(TrainConfig(**kw), train, [], str(out_dir))
     t.load(state)
     seconds, losses = [], []
@@ -63,7 +63,7 @@ def worker(state: str, steps: int, data: list[str]) -> None:
     print(json.dumps({"seconds": seconds, "losses": losses, "package": package}))
 
 
-def run_tree(src: Path | None, state: str, steps: int, data: list[str]) -> dict:
+def run_tree(src: Path | None, state: str, steps: int, data: list[str], work: Path) -> dict:
     # the tree goes first on sys.path: before the working directory (the run's relative
     # data paths need the repository as cwd) and before the editable install
     first = f"sys.path.insert(0, {str(src.resolve())!r}); " if src is not None else ""
@@ -80,6 +80,8 @@ def run_tree(src: Path | None, state: str, steps: int, data: list[str]) -> dict:
         "--worker",
         "--steps",
         str(steps),
+        "--work",
+        str(work),
         "--data",
         *data,
     ]
@@ -100,13 +102,19 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=8)
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--data", nargs="+", default=TRAIN_DATA)
+    ap.add_argument(
+        "--work",
+        type=Path,
+        default=Path("runs/bench_train_step"),
+        help="the trainers' scratch folder",
+    )
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
     if not Path(a.state).is_file():
         raise SystemExit(f"bench_train_step: {a.state} does not exist")
     if a.worker:
-        worker(a.state, a.steps, a.data)
+        worker(a.state, a.steps, a.data, a.work)
         return
     if a.baseline is not None and not (a.baseline / "ride_vo" / "__init__.py").is_file():
         raise SystemExit(f"bench_train_step: {a.baseline} holds no ride_vo/ package")
@@ -115,7 +123,7 @@ def main() -> None:
     for r in range(a.rounds):
         order = list(trees) if r % 2 == 0 else list(trees)[::-1]
         for name in order:
-            out = run_tree(trees[name], a.state, a.steps, a.data)
+            out = run_tree(trees[name], a.state, a.steps, a.data, a.work)
             med = statistics.median(out["seconds"])
             if r == 0:
                 print(f"{name}: ride_vo from {out['package']}")
