@@ -6,7 +6,7 @@ STATE is a `last.pt` of `ride-vo train` (e.g. model/training/ride-t/last.pt); SR
 holding another `ride_vo/` (e.g. `git archive COMMIT ride_vo | tar -x -C SRC`). Each round
 runs every tree in its own process (the order alternating), each loading STATE and taking
 the same `--steps` training steps on the run's data (tools/train.sh's sources, one torch
-thread, float32, the run's own training settings). Prints the median seconds per step
+thread, float32, the run's own training settings, or those of --set KEY=VALUE). Prints the median seconds per step
 of each tree per round, and whether the trees computed the same losses, bit for bit.
 Prints a table and writes JSON with --json.
 """
@@ -32,7 +32,7 @@ TRAIN_DATA = [  # tools/train.sh's sources
 ]
 
 
-def worker(state: str, steps: int, data: list[str], work: Path) -> None:
+def worker(state: str, steps: int, data: list[str], work: Path, over: list[str]) -> None:
     """Run ``steps`` training steps from ``state``; print JSON {seconds, losses}."""
     import time
 
@@ -47,6 +47,9 @@ def worker(state: str, steps: int, data: list[str], work: Path) -> None:
     known = TrainConfig.__dataclass_fields__
     kw = {k: v for k, v in run.items() if k in known}
     kw.update(threads=1, val_pairs=0, progress=False, precision="fp32")
+    for item in over:  # KEY=VALUE over the run's settings, e.g. crop=182 batch=2
+        k, v = item.split("=", 1)
+        kw[k] = type(kw[k])(v) if k in kw and kw[k] is not None else v
     pre = Preprocess(crop="auto", max_side=480)
     train = [split_holdout(load_source(parse_source(s), pre), 10)[0] for s in data]
     out_dir = work / str(os.getpid())
@@ -63,7 +66,9 @@ def worker(state: str, steps: int, data: list[str], work: Path) -> None:
     print(json.dumps({"seconds": seconds, "losses": losses, "package": package}))
 
 
-def run_tree(src: Path | None, state: str, steps: int, data: list[str], work: Path) -> dict:
+def run_tree(
+    src: Path | None, state: str, steps: int, data: list[str], work: Path, over: list[str]
+) -> dict:
     # the tree goes first on sys.path: before the working directory (the run's relative
     # data paths need the repository as cwd) and before the editable install
     first = f"sys.path.insert(0, {str(src.resolve())!r}); " if src is not None else ""
@@ -82,6 +87,7 @@ def run_tree(src: Path | None, state: str, steps: int, data: list[str], work: Pa
         str(steps),
         "--work",
         str(work),
+        *(["--set", *over] if over else []),
         "--data",
         *data,
     ]
@@ -103,6 +109,13 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--data", nargs="+", default=TRAIN_DATA)
     ap.add_argument(
+        "--set",
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        help="training settings over the state's, e.g. crop=182 batch=2",
+    )
+    ap.add_argument(
         "--work",
         type=Path,
         default=Path("runs/bench_train_step"),
@@ -114,8 +127,15 @@ def main() -> None:
     if not Path(a.state).is_file():
         raise SystemExit(f"bench_train_step: {a.state} does not exist")
     if a.worker:
-        worker(a.state, a.steps, a.data, a.work)
+        worker(a.state, a.steps, a.data, a.work, a.set)
         return
+    from ride_vo.ride.train.trainer import TrainConfig
+
+    for item in a.set:
+        if "=" not in item or item.split("=", 1)[0] not in TrainConfig.__dataclass_fields__:
+            raise SystemExit(
+                f"bench_train_step: --set {item!r}: expected KEY=VALUE with a training setting as KEY"
+            )
     if a.baseline is not None and not (a.baseline / "ride_vo" / "__init__.py").is_file():
         raise SystemExit(f"bench_train_step: {a.baseline} holds no ride_vo/ package")
     trees = {"current": None} | ({"baseline": a.baseline} if a.baseline else {})
@@ -123,7 +143,7 @@ def main() -> None:
     for r in range(a.rounds):
         order = list(trees) if r % 2 == 0 else list(trees)[::-1]
         for name in order:
-            out = run_tree(trees[name], a.state, a.steps, a.data, a.work)
+            out = run_tree(trees[name], a.state, a.steps, a.data, a.work, a.set)
             med = statistics.median(out["seconds"])
             if r == 0:
                 print(f"{name}: ride_vo from {out['package']}")
