@@ -435,3 +435,15 @@ def test_bench_train_step_finds_the_same_losses_in_the_same_tree(tmp_path: Path)
         math.isfinite(v) for v in res["losses"]["current"]
     )
     assert {row["tree"] for row in res["rows"]} == {"current", "baseline"}
+
+
+def test_bench_train_step_refuses_an_unknown_setting(tmp_path: Path):
+    root = Path(__file__).resolve().parents[1]
+    state = tmp_path / "last.pt"
+    state.write_bytes(b"not read: the settings are checked first")
+    r = subprocess.run(
+        [sys.executable, str(root / "tools" / "bench_train_step.py"), str(state), "--set", "nope=1"],
+        cwd=root, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert r.returncode != 0
+    assert "--set 'nope=1'" in r.stderr and "Traceback" not in r.stderr
