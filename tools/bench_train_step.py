@@ -22,14 +22,8 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-DATA = "../shared/data"
-TRAIN_DATA = [  # tools/train.sh's sources
-    f"{DATA}/laparoscopy_cholecystectomy/endo.mp4",
-    f"{DATA}/laparoscopy_cholecystectomy/frames_320x240",
-    f"{DATA}/scared_d9_640:1-100",
-    "checkpoints/synth_train",
-    f"{DATA}/train_extra",
-]
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # also when run by runpy (workers)
+from bench_train_precision import TRAIN_DATA  # noqa: E402  (tools/train.sh's sources)
 
 
 def worker(state: str, steps: int, data: list[str], work: Path, over: list[str]) -> None:
@@ -49,7 +43,10 @@ def worker(state: str, steps: int, data: list[str], work: Path, over: list[str])
     kw.update(threads=1, val_pairs=0, progress=False, precision="fp32")
     for item in over:  # KEY=VALUE over the run's settings, e.g. crop=182 batch=2
         k, v = item.split("=", 1)
-        kw[k] = type(kw[k])(v) if k in kw and kw[k] is not None else v
+        try:  # numbers and true/false as JSON, anything else as text
+            kw[k] = json.loads(v)
+        except json.JSONDecodeError:
+            kw[k] = v
     pre = Preprocess(crop="auto", max_side=480)
     train = [split_holdout(load_source(parse_source(s), pre), 10)[0] for s in data]
     out_dir = work / str(os.getpid())
