@@ -247,6 +247,10 @@ def test_onnx_threads_setting_reaches_the_extractor_session(tmp_path):
         Tracker(
             open_sequence(root), TrackerConfig(features="ride-t", onnx_threads=-1), tmp_path / "e"
         )
+    # a count no machine can use is refused before any thread starts (100,000 took 16 GB)
+    with pytest.raises(InputError, match=r"onnx_threads 100000 is more than 8 per core"):
+        TrackerConfig.from_dict({"onnx_threads": 100_000})
+    assert TrackerConfig.from_dict({"onnx_threads": 8 * os.cpu_count()}).onnx_threads > 0
 
 
 def _rrd_rows(path):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from types import UnionType
@@ -166,6 +167,7 @@ POSITIVE = (
 )  # fmt: skip
 FRACTION = ("ratio", "kf_inlier_ratio", "sgbm_scale")  # (0, 1]
 UNIT = ("dual_softmax_threshold", "check_min_support")  # [0, 1]
+MAX_THREADS_PER_CORE = 8  # onnx_threads
 
 
 def setting_problems(cfg: TrackerConfig) -> list[tuple[str, str]]:
@@ -190,6 +192,13 @@ def setting_problems(cfg: TrackerConfig) -> list[tuple[str, str]]:
         out.append(("input_size", f"{cfg.input_size!r} must be null (auto), 0 (native) or a size"))
     if cfg.sgbm_block_size % 2 == 0:
         out.append(("sgbm_block_size", f"{cfg.sgbm_block_size!r} must be odd"))
+    cores = os.cpu_count() or 1
+    if cfg.onnx_threads > MAX_THREADS_PER_CORE * cores:  # each is an OS thread with its stack
+        out.append((
+            "onnx_threads",
+            f"{cfg.onnx_threads!r} is more than {MAX_THREADS_PER_CORE} per core of this machine's "
+            f"{cores} (at most {MAX_THREADS_PER_CORE * cores}; 0: auto)",
+        ))  # fmt: skip
     return out
 
 
