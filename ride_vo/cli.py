@@ -22,6 +22,7 @@ import logging
 import signal
 import sys
 import threading
+import traceback
 
 from ride_vo import __version__
 from ride_vo.errors import RideVOError
@@ -48,7 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="ride-vo",
         description="Visual odometry for endoscopic stereo video on RIDE keypoints.",
-        epilog="exit codes: 0 done; 2 bad input; 3 not available; 4 run posed no frame; "
+        epilog="exit codes: 0 done; 1 internal error (a bug: -v prints its traceback); "
+        "2 bad input; 3 not available; 4 run posed no frame; "
         "130 interrupted (Ctrl-C); 143 terminated (SIGTERM); both stop like Ctrl-C and keep "
         "the outputs written so far",
     )
@@ -74,6 +76,7 @@ class Terminated(KeyboardInterrupt):
 
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, as a shell reports a process stopped by Ctrl-C
 EXIT_TERMINATED = 143  # 128 + SIGTERM
+EXIT_INTERNAL = 1  # an exception no check foresaw: a bug to report
 
 
 def _on_sigterm(signum, frame) -> None:
@@ -123,6 +126,15 @@ def main(argv: list[str] | None = None) -> int:
             return EXIT_TERMINATED
         print(f"ride-vo {args.command}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except Exception as exc:  # a bug, not the user's input: one line, the traceback with -v
+        if args.verbose:
+            traceback.print_exc()
+        print(
+            f"ride-vo {args.command}: internal error: {type(exc).__name__}: {exc} (a bug in "
+            "ride-vo; rerun with -v for the traceback and report it)",
+            file=sys.stderr,
+        )
+        return EXIT_INTERNAL
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)

@@ -58,3 +58,20 @@ def test_other_libraries_info_lines_stay_out_of_the_console():
             [sys.executable, "-c", code % (argv,)], capture_output=True, text=True, check=True
         )
         assert out.stdout.strip().splitlines()[-1] == expected, out.stdout
+
+
+def test_an_unforeseen_exception_is_one_line_and_exit_1(tmp_path, capsys, monkeypatch):
+    """The last resort: an exception no check foresaw is a one-line internal error (exit 1),
+    its traceback only with -v."""
+    import ride_vo.commands.synth as synth
+
+    def broken(args):
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(synth, "main", broken)
+    assert main(["synth", str(tmp_path / "s")]) == 1
+    err = capsys.readouterr().err
+    assert "ride-vo synth: internal error: RuntimeError: boom" in err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert main(["-v", "synth", str(tmp_path / "s")]) == 1
+    assert "Traceback" in capsys.readouterr().err
