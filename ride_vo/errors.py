@@ -1,5 +1,9 @@
 """Errors that the CLI turns into a one-line message and a non-zero exit."""
 
+from __future__ import annotations
+
+from pathlib import Path
+
 
 class RideVOError(Exception):
     """A problem with the user's input or environment, stated in one line.
@@ -19,3 +23,17 @@ class NotAvailableError(RideVOError):
     """A feature that is not built yet, or whose optional dependency is missing."""
 
     exit_code = 3
+
+
+def read_text(path: str | Path, what: str = "file") -> str:
+    """The UTF-8 text of ``path``; an InputError naming it when it is binary (an image, an
+    archive, a file saved in another encoding) instead of a UnicodeDecodeError."""
+    p = Path(path)
+    data = p.read_bytes()
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise InputError(
+            f"{p}: not a text {what} (byte 0x{data[e.start]:02x} at offset {e.start} is not "
+            "UTF-8 text)"
+        ) from None

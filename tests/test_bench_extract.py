@@ -142,5 +142,5 @@ def test_bench_run_against_runs_each_row_with_and_without_the_settings(tmp_path,
     capsys.readouterr()
     assert main([*argv[:-6], "--against", "sgbm_scale=3", "-o", str(tmp_path / "x.json")]) == 2
     err = capsys.readouterr().err
-    assert "sgbm_scale 3.0 must be in (0, 1]" in err and "Traceback" not in err
+    assert "sgbm_scale 3.0 must be in [0.125, 1]" in err and "Traceback" not in err
     assert not (tmp_path / "x.json").exists()

@@ -158,8 +158,8 @@ def test_config_presets_files_and_frame_ranges(tmp_path):
         ({"ratio": 0, "depth": "foo"}, "sgbm, sparse; ratio 0.0 must be in (0, 1]"),
         ({"max_depth_mm": 10}, "max_depth_mm 10.0 must exceed min_depth_mm"),
         ({"sgbm_block_size": 4}, "sgbm_block_size 4 must be odd"),
-        ({"sgbm_scale": 0}, "sgbm_scale 0.0 must be in (0, 1]"),
-        ({"sgbm_scale": 2}, "sgbm_scale 2.0 must be in (0, 1]"),
+        ({"sgbm_scale": 0}, "sgbm_scale 0.0 must be in [0.125, 1]"),
+        ({"sgbm_scale": 2}, "sgbm_scale 2.0 must be in [0.125, 1]"),
     ]:
         with pytest.raises(InputError, match=re.escape(why)):
             TrackerConfig.from_dict(bad)

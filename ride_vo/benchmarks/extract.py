@@ -39,9 +39,45 @@ REPO = Path(__file__).resolve().parents[2]
 def _size(s: str) -> tuple[int, int]:
     try:
         w, h = s.lower().split("x")
-        return int(w), int(h)
+        size = int(w), int(h)
     except ValueError:
         raise argparse.ArgumentTypeError(f"size {s!r}: expected WxH, e.g. 640x512") from None
+    if min(size) < 16:
+        raise argparse.ArgumentTypeError(f"size {s!r}: width and height must be >= 16 px")
+    return size
+
+
+def _sizes(text: str) -> list[tuple[int, int]]:
+    """``--sizes``: a comma list of WxH."""
+    sizes = [_size(s.strip()) for s in text.split(",") if s.strip()]
+    if not sizes:
+        raise argparse.ArgumentTypeError("expected a comma list of WxH, e.g. 640x512,320x256")
+    return sizes
+
+
+def _at_least_1(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{v}: must be at least 1")
+    return v
+
+
+def _numbers(kind: type):
+    def parse(text: str) -> list:
+        try:
+            vals = [kind(s) for s in text.split(",") if s.strip()]
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{text!r}: expected a comma list of {kind.__name__}s"
+            ) from None
+        if not vals or not all(np.isfinite(vals)):
+            raise argparse.ArgumentTypeError(f"{text!r}: expected finite {kind.__name__}s")
+        return vals
+
+    return parse
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -49,13 +85,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--list", action="store_true", help="print each configuration's params and MACs, exit"
     )
     p.add_argument("--configs", default="ride-t,ride", help="comma list (default ride-t,ride)")
-    p.add_argument("--sizes", default="640x512,320x256", help="comma list of WxH input sizes")
     p.add_argument(
-        "--reps", type=int, default=3, help="timed repetitions after 1 warm-up (default 3)"
+        "--sizes", type=_sizes, default="640x512,320x256", help="comma list of WxH input sizes"
+    )
+    p.add_argument(
+        "--reps", type=_at_least_1, default=3, help="timed repetitions after 1 warm-up (default 3)"
     )
     p.add_argument(
         "--threads",
-        type=int,
+        type=_at_least_1,
         default=None,
         help="threads for torch/onnxruntime (default: all cores)",
     )
@@ -67,7 +105,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--calib-frames",
-        type=int,
+        type=_at_least_1,
         default=8,
         help="int8 calibration frames, spread over frames 1-100 (default 8)",
     )
@@ -75,14 +113,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--calib-size", type=_size, default=(320, 256), help="calibration WxH (default 320x256)"
     )
     p.add_argument(
-        "--mma-frames", default="120,150,180", help="frame numbers for the rotated-pair MMA"
+        "--mma-frames",
+        type=_numbers(int),
+        default="120,150,180",
+        help="frame numbers for the rotated-pair MMA",
     )
-    p.add_argument("--mma-angles", default="45,90,135,180", help="rotation angles in degrees")
+    p.add_argument(
+        "--mma-angles",
+        type=_numbers(float),
+        default="45,90,135,180",
+        help="rotation angles in degrees",
+    )
     p.add_argument(
         "--mma-size", type=_size, default=(320, 256), help="MMA image WxH (default 320x256)"
     )
     p.add_argument(
-        "--mma-keypoints", type=int, default=2000, help="top-k for the MMA (default 2000)"
+        "--mma-keypoints", type=_at_least_1, default=2000, help="top-k for the MMA (default 2000)"
     )
     p.add_argument(
         "--model-dir",
@@ -462,8 +508,8 @@ def run_benchmark(
             f"--configs {args.configs!r}: unknown network configuration(s) "
             f"{', '.join(unknown) or '(none given)'}; choose from {', '.join(sorted(CONFIGS))}"
         )
-    sizes = [_size(s) for s in args.sizes.split(",")]
-    reps = max(1, args.reps)
+    sizes = args.sizes
+    reps = args.reps
     base = read_frame(frames, 101)
     result: dict[str, Any] = {
         "command": " ".join(["ride-vo"] + sys.argv[1:]),
@@ -521,8 +567,7 @@ def run_benchmark(
 
     calib_n = max(1, args.calib_frames)
     calib_ids = np.linspace(1, 100, calib_n).round().astype(int)
-    mma_ids = [int(s) for s in args.mma_frames.split(",") if s.strip()]
-    angles = [float(s) for s in args.mma_angles.split(",") if s.strip()]
+    mma_ids, angles = args.mma_frames, args.mma_angles
     mma_imgs = [resize(read_frame(frames, i), args.mma_size) for i in mma_ids]
 
     if not args.no_classical:

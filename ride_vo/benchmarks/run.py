@@ -288,8 +288,9 @@ def main(args: argparse.Namespace) -> int:
 
     settings = parse_settings(args.set, flag="bench run: --set")
     against = parse_settings(args.against, flag="bench run: --against")
-    if against:  # the current tree's names, types and ranges, before any run
-        TrackerConfig.from_dict({**settings, **against})
+    # the current tree's names, types and ranges, before any run (a --baseline checkout
+    # ignores a setting it does not have)
+    TrackerConfig.from_dict({**settings, **against})
     if args.baseline is not None and not (Path(args.baseline) / "ride_vo").is_dir():
         from ride_vo.errors import InputError
 

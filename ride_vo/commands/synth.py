@@ -56,6 +56,8 @@ def main(args: argparse.Namespace) -> int:
         raise InputError(f"--frames {args.frames}: need at least 1")
     if not args.fps > 0:
         raise InputError(f"--fps {args.fps}: must be positive")
+    if args.seed < 0:
+        raise InputError(f"--seed {args.seed}: must be at least 0")
     cfg = SynthConfig(
         frames=args.frames,
         size=_size(args.size),

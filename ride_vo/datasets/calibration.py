@@ -282,6 +282,8 @@ def calibration_from_dict(
         left, right, stereo = data["left"], data.get("right"), data.get("stereo") or {}
         if not isinstance(left, dict) or "K" not in left:
             raise InputError(f"calibration {path}: 'left' needs a 'K' entry")
+        if not isinstance(stereo, dict):
+            raise InputError(f"calibration {path}: 'stereo' must be a mapping with 'R' and 'T'")
         return _build(
             path,
             left["K"],

@@ -75,13 +75,13 @@ def read_tum(path: str | Path, unit_mm: bool = False) -> tuple[np.ndarray, np.nd
     ``unit_mm``: the file's translations are already millimetres (else metres).
     Raises ``InputError`` naming the file and line on a malformed row.
     """
-    from ride_vo.errors import InputError
+    from ride_vo.errors import InputError, read_text
 
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: trajectory file not found")
     stamps, poses = [], []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(read_text(path, "TUM trajectory").splitlines(), 1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
@@ -92,6 +92,10 @@ def read_tum(path: str | Path, unit_mm: bool = False) -> tuple[np.ndarray, np.nd
             raise InputError(f"{path}:{lineno}: not a number in TUM row {line!r}") from None
         if len(vals) != 8:
             raise InputError(f"{path}:{lineno}: TUM rows need 8 columns, found {len(vals)}")
+        if not np.all(np.isfinite(vals)):
+            raise InputError(f"{path}:{lineno}: a value that is not finite in TUM row {line!r}")
+        if np.linalg.norm(vals[4:8]) < 1e-9:
+            raise InputError(f"{path}:{lineno}: the quaternion (qx qy qz qw) has zero length")
         T = np.eye(4)
         T[:3, :3] = quat_xyzw_to_matrix(vals[4:8])
         T[:3, 3] = np.array(vals[1:4]) * (1.0 if unit_mm else 1000.0)

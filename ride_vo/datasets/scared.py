@@ -98,7 +98,7 @@ def read_frame_data(
     stored; decode it with :func:`ride_vo.datasets.conventions.decode_scared_pose`.
     The calibration has ``image_size == (0, 0)`` (frame_data holds no size).
     """
-    if isinstance(source, dict):
+    if not isinstance(source, (str, Path, bytes, bytearray)):  # already parsed
         data, where = source, name or "<frame_data>"
     else:
         if isinstance(source, (bytes, bytearray)):

@@ -64,7 +64,7 @@ from ride_vo.datasets.images import (
     read_or_defer,
     size_problem,
 )
-from ride_vo.errors import InputError
+from ride_vo.errors import InputError, read_text
 
 log = logging.getLogger(__name__)
 
@@ -79,7 +79,7 @@ def is_stereo_folder(path: Path) -> bool:
 def read_times(path: Path, n: int) -> np.ndarray:
     """``times.txt``: one float (s) per line for each of ``n`` frames."""
     vals = []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(read_text(path, "times file").splitlines(), 1):
         line = line.split("#", 1)[0].strip()
         if not line:
             continue
@@ -87,6 +87,8 @@ def read_times(path: Path, n: int) -> np.ndarray:
             vals.append(float(line.split()[0]))
         except ValueError:
             raise InputError(f"{path}:{lineno}: not a timestamp: {line!r}") from None
+        if not np.isfinite(vals[-1]):
+            raise InputError(f"{path}:{lineno}: not a finite timestamp: {line!r}")
     if len(vals) != n:
         raise InputError(f"{path}: {len(vals)} timestamps for {n} frames")
     t = np.array(vals, np.float64)
@@ -104,9 +106,12 @@ def read_folder_fps(root: Path) -> float | None:
     p = root / "fps.txt"
     if p.is_file():
         try:
-            return float(p.read_text().split("#")[0].split()[0])
-        except (ValueError, IndexError):
+            fps = float(p.read_text().split("#")[0].split()[0])
+        except (ValueError, IndexError):  # UnicodeDecodeError is a ValueError
             raise InputError(f"{p}: not a frame rate (one number, frames per second)") from None
+        if not (np.isfinite(fps) and fps > 0):
+            raise InputError(f"{p}: frame rate {fps!r} must be a positive number")
+        return fps
     p = root / "EXTRACTION_INFO.txt"
     if p.is_file():
         m = _rate.search(p.read_text(errors="replace"))
@@ -154,6 +159,7 @@ class StereoFolderSequence(Sequence):
                 f"{len(self.right_files)}"
             )
         n = len(self.left_files)
+        self._warn_unpaired_names()
         # calibration, checked against the first readable left image
         calib_path = Path(calibration) if calibration is not None else find_calibration(root)
         if calib_path is None:
@@ -231,6 +237,21 @@ class StereoFolderSequence(Sequence):
             if p.is_file():
                 return read_depth_file(p, self._png_scale() if ext == ".png" else 1.0)
         return None
+
+    def _warn_unpaired_names(self) -> None:
+        """Left and right images pair by order; say so when their frame numbers disagree
+        (a renamed or missing file shifts every pair after it)."""
+        rel = [
+            a - b if a is not None and b is not None else (a is None, b is None)
+            for a, b in zip(map(frame_number, self.left_files), map(frame_number, self.right_files))
+        ]
+        i = next((i for i, r in enumerate(rel) if r != rel[0]), None)
+        if i is not None:
+            log.warning(
+                "%s: left and right images pair by order, but their frame numbers disagree "
+                "from pair %d on (%s with %s): check for a renamed or missing file",
+                self.root, i, self.left_files[i].name, self.right_files[i].name,
+            )  # fmt: skip
 
     def _png_scale(self) -> float:
         if self._png_depth_scale is None:

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from types import UnionType
 from typing import Any, Union, get_args, get_origin, get_type_hints
 
-from ride_vo.errors import InputError
+from ride_vo.errors import InputError, read_text
 
 
 @dataclass
@@ -165,9 +166,13 @@ AT_LEAST_0 = (
 POSITIVE = (
     "ransac_threshold_px", "pnp_threshold_px", "min_depth_mm", "pixel_sigma", "stereo_sigma",
 )  # fmt: skip
-FRACTION = ("ratio", "kf_inlier_ratio", "sgbm_scale")  # (0, 1]
+FRACTION = ("ratio", "kf_inlier_ratio")  # (0, 1]
 UNIT = ("dual_softmax_threshold", "check_min_support")  # [0, 1]
 MAX_THREADS_PER_CORE = 8  # onnx_threads
+# below 1/8 an endoscope frame leaves too few pixels for SGBM's disparity range (at 0.001
+# OpenCV tried to allocate 2^64 bytes)
+MIN_SGBM_SCALE = 0.125
+INT_MAX = 2**31 - 1  # the integer settings reach OpenCV and onnxruntime as C ints
 
 
 def setting_problems(cfg: TrackerConfig) -> list[tuple[str, str]]:
@@ -184,6 +189,15 @@ def setting_problems(cfg: TrackerConfig) -> list[tuple[str, str]]:
         (UNIT, lambda v: 0 <= v <= 1, "must be in [0, 1]"),
     ):
         out += [(k, f"{getattr(cfg, k)!r} {rule}") for k in names if not ok(getattr(cfg, k))]
+    hints = get_type_hints(TrackerConfig)
+    for f in fields(cfg):
+        v = getattr(cfg, f.name)
+        if float in _types(hints[f.name]) and isinstance(v, float) and not math.isfinite(v):
+            out.append((f.name, f"{v!r} must be a finite number"))
+        if isinstance(v, int) and not isinstance(v, bool) and abs(v) > INT_MAX:
+            out.append((f.name, f"{v!r} is too large (at most {INT_MAX})"))
+    if not MIN_SGBM_SCALE <= cfg.sgbm_scale <= 1:
+        out.append(("sgbm_scale", f"{cfg.sgbm_scale!r} must be in [{MIN_SGBM_SCALE}, 1]"))
     if not 0 < cfg.ransac_confidence < 1:
         out.append(("ransac_confidence", f"{cfg.ransac_confidence!r} must be in (0, 1)"))
     if cfg.max_depth_mm <= cfg.min_depth_mm:
@@ -202,10 +216,14 @@ def setting_problems(cfg: TrackerConfig) -> list[tuple[str, str]]:
     return out
 
 
+def _types(hint: Any) -> tuple[Any, ...]:
+    return get_args(hint) if get_origin(hint) in (Union, UnionType) else (hint,)
+
+
 def checked_value(key: str, value: Any, hint: Any) -> Any:
     """``value`` as the setting ``key`` of type ``hint`` (int, float, bool, str, or one of
     them or None) takes it; an InputError that names the key and the types otherwise."""
-    allowed = get_args(hint) if get_origin(hint) in (Union, UnionType) else (hint,)
+    allowed = _types(hint)
     for t in allowed:
         if t is type(None) and value is None:
             return None
@@ -238,7 +256,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 def preset(name: str) -> TrackerConfig:
-    if name not in PRESETS:
+    if not isinstance(name, str) or name not in PRESETS:
         raise InputError(f"unknown tracker preset {name!r}; choose from {', '.join(PRESETS)}")
     return TrackerConfig.from_dict(PRESETS[name])
 
@@ -248,7 +266,7 @@ def load_config(path: str | Path) -> TrackerConfig:
     p = Path(path)
     if not p.is_file():
         raise InputError(f"{p}: config file not found")
-    text = p.read_text()
+    text = read_text(p, "config file")
     try:
         if p.suffix.lower() in (".yaml", ".yml"):
             try:

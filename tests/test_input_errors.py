@@ -1,0 +1,155 @@
+"""Bad inputs a user can give: each is one line naming the file or setting and a non-zero
+exit, never a traceback (the last-resort handler's 'internal error' included)."""
+
+from __future__ import annotations
+
+import logging
+
+import pytest
+from tracker_scene import make_sequence
+
+from ride_vo.cli import main
+from ride_vo.datasets import open_sequence
+from ride_vo.datasets.conventions import read_tum
+from ride_vo.datasets.scared import read_frame_data
+from ride_vo.datasets.stereo_folder import read_folder_fps, read_times
+from ride_vo.errors import InputError, read_text
+from ride_vo.tracking.config import TrackerConfig, load_config
+
+PNG_BYTES = b"\x89PNG\r\n\x1a\n" + bytes(range(256))
+
+
+def _one_line_error(capsys, rc: int, *needles: str) -> str:
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert "Traceback" not in err and "internal error" not in err, err
+    for n in needles:
+        assert n in err, err
+    return err
+
+
+def test_read_text_names_a_binary_file(tmp_path):
+    p = tmp_path / "x.txt"
+    p.write_bytes(PNG_BYTES)
+    with pytest.raises(InputError, match=r"x.txt: not a text TUM file \(byte 0x89 at offset 0"):
+        read_text(p, "TUM file")
+    p.write_text("plain é\n", encoding="utf-8")
+    assert read_text(p) == "plain é\n"
+
+
+def test_config_files_binary_or_with_a_bad_preset(tmp_path):
+    p = tmp_path / "c.json"
+    p.write_bytes(PNG_BYTES)
+    with pytest.raises(InputError, match="not a text config file"):
+        load_config(p)
+    p.write_text('{"preset": [1]}')
+    with pytest.raises(InputError, match="unknown tracker preset"):
+        load_config(p)
+
+
+@pytest.mark.parametrize(
+    "settings, message",
+    [
+        ({"max_depth_mm": float("nan")}, "max_depth_mm nan must be a finite number"),
+        ({"ratio": float("inf")}, "ratio inf must be a finite number"),
+        ({"max_keypoints": 99_999_999_999}, "max_keypoints 99999999999 is too large"),
+        ({"sgbm_scale": 0.001}, "sgbm_scale 0.001 must be in [0.125, 1]"),
+        ({"sgbm_scale": 0.0}, "sgbm_scale 0.0 must be in [0.125, 1]"),
+    ],
+)
+def test_tracker_settings_out_of_range(settings, message):
+    with pytest.raises(InputError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        TrackerConfig.from_dict(settings)
+    assert TrackerConfig.from_dict({"sgbm_scale": 0.5}).sgbm_scale == 0.5
+
+
+def test_tum_files_that_are_binary_not_finite_or_without_rotation(tmp_path):
+    p = tmp_path / "gt.txt"
+    p.write_bytes(PNG_BYTES)
+    with pytest.raises(InputError, match="not a text TUM trajectory"):
+        read_tum(p)
+    p.write_text("0 0 0 0 nan 0 0 1\n")
+    with pytest.raises(InputError, match=r"gt.txt:1: a value that is not finite"):
+        read_tum(p)
+    p.write_text("0 0 0 0 0 0 0 1\n1 0 0 0 0 0 0 0\n")
+    with pytest.raises(InputError, match=r"gt.txt:2: the quaternion \(qx qy qz qw\) has zero"):
+        read_tum(p)
+
+
+def test_times_and_fps_files(tmp_path):
+    p = tmp_path / "times.txt"
+    p.write_bytes(PNG_BYTES)
+    with pytest.raises(InputError, match="not a text times file"):
+        read_times(p, 2)
+    p.write_text("0.0\nnan\n")
+    with pytest.raises(InputError, match=r"times.txt:2: not a finite timestamp"):
+        read_times(p, 2)
+    (tmp_path / "fps.txt").write_text("-5\n")
+    with pytest.raises(InputError, match="fps.txt: frame rate -5.0 must be a positive number"):
+        read_folder_fps(tmp_path)
+
+
+def test_calibration_with_a_stereo_entry_that_is_not_a_mapping(tmp_path):
+    from ride_vo.datasets.calibration import calibration_from_dict
+
+    K = [[500, 0, 160], [0, 500, 128], [0, 0, 1]]
+    with pytest.raises(InputError, match="'stereo' must be a mapping with 'R' and 'T'"):
+        calibration_from_dict({"left": {"K": K}, "right": {"K": K}, "stereo": "x"})
+
+
+def test_scared_frame_data_that_is_a_list():
+    with pytest.raises(InputError, match="not a SCARED frame_data file"):
+        read_frame_data([1], name="frame_data000000.json")
+
+
+def test_right_images_that_do_not_pair_by_name_are_warned_about(tmp_path, caplog):
+    root, _ = make_sequence(tmp_path / "seq", n_frames=3)
+    with caplog.at_level(logging.WARNING, logger="ride_vo"):
+        open_sequence(root)
+    assert "frame numbers disagree" not in caplog.text
+    right = sorted((root / "right").iterdir())
+    right[1].rename(right[1].with_name("zzz" + right[1].suffix))
+    with caplog.at_level(logging.WARNING, logger="ride_vo"):
+        open_sequence(root)
+    assert "pair by order, but their frame numbers disagree from pair 1 on" in caplog.text
+
+
+def test_bench_run_refuses_an_unknown_setting_without_against(tmp_path, capsys):
+    root, _ = make_sequence(tmp_path / "seq", n_frames=3)
+    rc = main(["bench", "run", str(root), "--frames", "0:3", "--features", "orb",
+               "--set", "foo=1", "-o", str(tmp_path / "b.json")])  # fmt: skip
+    _one_line_error(capsys, rc, "unknown key(s) foo")
+    assert not (tmp_path / "b.json").exists()
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--sizes", "abc"], "size 'abc': expected WxH"),
+        (["--sizes", "0x0"], "width and height must be >= 16 px"),
+        (["--reps", "0"], "0: must be at least 1"),
+        (["--mma-frames", "abc"], "expected a comma list of ints"),
+        (["--mma-angles", "nan"], "expected finite floats"),
+    ],
+)
+def test_bench_extract_arguments(argv, message, capsys):
+    with pytest.raises(SystemExit) as exc:  # argparse: usage + one line
+        main(["bench", "extract", *argv])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+
+
+def test_synth_refuses_a_negative_seed(tmp_path, capsys):
+    rc = main(["synth", str(tmp_path / "s"), "--seed", "-1", "--frames", "2", "-q"])
+    _one_line_error(capsys, rc, "--seed -1: must be at least 0")
+    assert not (tmp_path / "s").exists()
+
+
+def test_run_with_a_binary_ground_truth_file(tmp_path, capsys):
+    root, _ = make_sequence(tmp_path / "seq", n_frames=3)
+    gt = tmp_path / "gt.txt"
+    gt.write_bytes(PNG_BYTES)
+    rc = main(["run", str(root), "--features", "orb", "--frames", "0:3", "--no-record", "-q",
+               "--ground-truth", str(gt), "-o", str(tmp_path / "out")])  # fmt: skip
+    _one_line_error(capsys, rc, "not a text TUM trajectory")
