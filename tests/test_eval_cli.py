@@ -391,3 +391,151 @@ def test_input_scale_keeps_one_content_scale_across_canvas_sizes(tmp_path, capsy
         rc = _run(["rotation", str(p), "--features", "ride-t", *bad, "-q"])
         err = capsys.readouterr().err
         assert rc != 0 and what in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    "argv, why",
+    [
+        (["traj", "{gt}", "{gt}", "--max-diff", "-1"], "--max-diff -1.0: must be positive"),
+        (["traj", "{gt}", "{gt}", "--max-diff", "nan"], "--max-diff nan: must be positive"),
+        (["traj", "{gt}", "{gt}", "--max-diff", "inf"], "--max-diff inf: must be positive"),
+        (["traj", "{gt}", "{gt}", "--rpe-delta", "0"], "--rpe-delta 0: must be >= 1 (frames)"),
+        (["traj", "{gt}", "{gt}", "--rpe-delta", "-1"], "--rpe-delta -1: must be >= 1"),
+        (["rotation", "{seq}", "--eps", "-1"], "--eps -1.0: must be positive and finite"),
+        (["rotation", "{seq}", "--eps", "3", "nan"], "--eps nan: must be positive"),
+        (["rotation", "{seq}", "--angle-step", "nan"], "--angle-step nan: must be positive"),
+        (["rotation", "{seq}", "--ds-threshold", "5"], "--ds-threshold 5.0: must be in [0, 1)"),
+        (["rotation", "{seq}", "--ds-threshold", "-0.5"], "--ds-threshold -0.5: must be in"),
+        (["rotation", "{seq}", "--ds-temperature", "inf"], "--ds-temperature inf: must be"),
+        (["rotation", "{seq}", "--ratio", "nan"], "--ratio nan: must be in (0, 1]"),
+        (["rotation", "{seq}", "--max-keypoints", "0"], "--max-keypoints 0: must be >= 1"),
+        (["rotation", "{seq}", "--threads", "0"], "--threads 0: must be >= 1"),
+        (["pose", "{seq}", "--thresholds", "-5"], "--thresholds -5.0: must be positive"),
+        (["pose", "{seq}", "--thresholds", "5", "inf"], "--thresholds inf: must be positive"),
+        (["pose", "{seq}", "--ransac-px", "-1"], "--ransac-px -1.0: must be positive"),
+        (["pose", "{seq}", "--ransac-px", "nan"], "--ransac-px nan: must be positive"),
+        (["pose", "{seq}", "--step", "0"], "--step 0: must be >= 1"),
+        (["pose", "{seq}", "--every", "0"], "--every 0: must be >= 1"),
+        (["pose", "{seq}", "--gaps", "1", "0"], "--gaps 0: must be >= 1"),
+        (["pose", "{seq}", "--rolls", "inf"], "--rolls inf: must be a finite angle"),
+        (["pose", "{seq}", "--size", "0x5"], "--size 0x5: must be at least 16x16"),
+        (["pose", "{seq}", "--size", "big"], "--size 'big': want WxH"),
+        (["tracking", "--synthetic", "{tmp}/syn", "--synthetic-size", "0x0"], "at least 16x16"),
+        (
+            [
+                "tracking",
+                "--synthetic",
+                "{tmp}/syn",
+                "--synthetic-size=0x0",
+                "--synthetic-kind=warp",
+            ],
+            "--synthetic-size 0x0: must be at least 16x16",
+        ),
+        (
+            [
+                "tracking",
+                "--synthetic",
+                "{tmp}/syn",
+                "--synthetic-size=1x1",
+                "--synthetic-kind=warp",
+            ],
+            "--synthetic-size 1x1: must be at least 16x16",
+        ),
+        (
+            ["tracking", "--synthetic", "{tmp}/syn", "--synthetic-size=-64x48"],
+            "--synthetic-size -64x48: must be at least 16x16",
+        ),
+        (["tracking", "--synthetic", "{tmp}/syn", "--seed", "-1"], "--seed -1: must be >= 0"),
+        (
+            ["tracking", "--synthetic", "{tmp}/syn", "--synthetic-frames", "5"],
+            "--synthetic-frames 5: need at least 21",
+        ),
+        (["tracking", "{tmp}/nonexist"], "nonexist: no such folder"),
+        (["tracking", "{gt}"], "groundtruth.txt: not a folder"),
+    ],
+)
+def test_eval_bad_option_values_exit_2_before_anything_is_written(
+    stereo_seq, tmp_path, capsys, argv, why
+):
+    """Each bad option value: exit 2, one line naming the option and what is allowed, no
+    traceback, and nothing read or written (no output folder, no --synthetic sequence)."""
+    argv = [a.format(seq=stereo_seq, gt=stereo_seq / "groundtruth.txt", tmp=tmp_path) for a in argv]
+    rc = _run([*argv, "-o", str(tmp_path / "o")] + (["-q"] if argv[0] != "traj" else []))
+    err = capsys.readouterr().err
+    assert rc == 2 and why in err and "Traceback" not in err, err
+    assert err.strip().count("\n") == 0 and err.startswith("ride-vo eval: error: "), err
+    assert not any(tmp_path.iterdir())
+
+
+def _labels_folder(root: Path, obj) -> Path:
+    import pickle
+
+    root.mkdir()
+    (root / "labels.pkl").write_bytes(pickle.dumps(obj))
+    return root
+
+
+@pytest.mark.parametrize(
+    "labels, why",
+    [
+        ({"a": np.ones((3, 3)), "000010": np.ones((3, 3))}, "label key 'a' is not a frame number"),
+        ({"0": "abc", "10": np.ones((3, 3))}, "labels of frame '0' are not numbers ('abc')"),
+        ({"10": np.ones((3, 3))}, "only one labelled frame; tracking needs at least two"),
+        (
+            {"10": np.c_[np.full((3, 2), 20.0), np.zeros(3)], "20": np.full((3, 3), 20.0)},
+            "no valid labels to score",
+        ),  # w = 0 everywhere in the reference frame
+        ({"10": np.ones((3, 3)), "20": np.ones((4, 3))}, "frame '20' has 4 labelled points"),
+    ],
+)
+def test_eval_tracking_bad_labels_name_the_file_and_entry(tmp_path, capsys, labels, why):
+    data = _labels_folder(tmp_path / "super", labels)
+    rc = _run(["tracking", str(data), "--features", "sift", "-o", str(tmp_path / "o"), "-q"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "labels.pkl: " in err and why in err and "Traceback" not in err, err
+
+
+def test_plot_tracking_without_a_score_says_n_a(tmp_path):
+    from ride_vo.eval.report import plot_tracking
+
+    res = {"sift:mnn": {"mean_error": None, "per_point": [float("nan")] * 3}}
+    plot_tracking(res, tmp_path / "p.png")
+    assert (tmp_path / "p.png").is_file()
+
+
+def test_eval_traj_names_the_empty_file_by_its_role(stereo_seq, tmp_path, capsys):
+    empty = tmp_path / "EMPTY.txt"
+    empty.write_text("")
+    gt = str(stereo_seq / "groundtruth.txt")
+    for argv, why in (
+        ([str(empty), gt], f"estimate {empty}: no poses"),
+        ([gt, str(empty)], f"ground truth {empty}: no poses"),
+        ([str(tmp_path / "nope.txt"), gt], "estimate "),
+    ):
+        rc = _run(["traj", *argv, "-o", str(tmp_path / "o")])
+        err = capsys.readouterr().err
+        assert rc == 2 and why in err and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize(
+    "argv, why",
+    [
+        (["rotation", "--frames", "3-1"], "--frames 3-1: range 3-1 is reversed"),
+        (["pose", "--frames", "1,4-2"], "--frames 1,4-2: range 4-2 is reversed"),
+        (
+            ["pose", "--pairs", "keyframe"],
+            "no keyframe pairs in frames all: keyframe pairs need per-frame depth and poses: "
+            "0 of 5 frames have depth",
+        ),
+        (
+            ["pose", "--pairs", "temporal", "--gaps", "9"],
+            "no temporal pairs in frames all: 5 of 5 frames have a ground-truth pose; a pair "
+            "needs two posed frames --gaps 9 apart",
+        ),
+    ],
+)
+def test_eval_frames_and_pairs_say_what_is_wrong(stereo_seq, tmp_path, capsys, argv, why):
+    action, *rest = argv
+    rc = _run([action, str(stereo_seq), *rest, "--features", "sift", "-o", str(tmp_path), "-q"])
+    err = capsys.readouterr().err
+    assert rc == 2 and why in err and "Traceback" not in err, err

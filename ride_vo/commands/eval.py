@@ -191,6 +191,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    _check_args(args)  # before anything is read or written
     out = Path(args.out) if getattr(args, "out", None) else Path("runs") / "eval" / args.eval_action
     out.mkdir(parents=True, exist_ok=True)
     action = {"rotation": _rotation, "pose": _pose, "tracking": _tracking, "traj": _traj}
@@ -202,6 +203,104 @@ def main(args: argparse.Namespace) -> int:
         f"in {time.time() - t0:.0f} s"
     )
     return 0
+
+
+# ---- argument checks --------------------------------------------------------------------
+
+SIZE_MIN = 16  # px per side of --synthetic-size and --size (ride_vo.synth renders 16x16 up)
+
+
+def _positive(option: str, values, unit: str = "") -> None:
+    """Each of ``values`` (one float or a list) must be a finite number > 0."""
+    import math
+
+    from ride_vo.errors import InputError
+
+    for v in values if isinstance(values, list) else [values]:
+        if not (math.isfinite(v) and v > 0):
+            raise InputError(f"{option} {v}: must be positive and finite{unit}")
+
+
+def _at_least(option: str, values, minimum: int, unit: str = "") -> None:
+    """Each of ``values`` (one int or a list) must be >= ``minimum``."""
+    from ride_vo.errors import InputError
+
+    for v in values if isinstance(values, list) else [values]:
+        if v < minimum:
+            raise InputError(f"{option} {v}: must be >= {minimum}{unit}")
+
+
+def parse_size(text: str, option: str, minimum: int = SIZE_MIN) -> tuple[int, int]:
+    """``"640x480"`` -> (640, 480); an InputError naming ``option`` unless both sides are
+    integers >= ``minimum``."""
+    from ride_vo.errors import InputError
+
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise InputError(f"{option} {text!r}: want WxH, e.g. 640x480") from None
+    if w < minimum or h < minimum:
+        raise InputError(f"{option} {text}: must be at least {minimum}x{minimum} (WxH, px)")
+    return w, h
+
+
+def _check_args(args) -> None:
+    """Refuse bad option values up front: one line naming the option and what is allowed."""
+    import math
+
+    from ride_vo.errors import InputError
+
+    action = args.eval_action
+    if action == "traj":
+        from ride_vo.eval.traj import check_association
+
+        check_association(args.max_diff, args.rpe_delta)
+        return
+    # the options of the matching experiments (rotation, pose, tracking)
+    if args.max_keypoints < 1:
+        raise InputError(f"--max-keypoints {args.max_keypoints}: must be >= 1")
+    if args.ratio is not None and not 0 < args.ratio <= 1:
+        raise InputError(f"--ratio {args.ratio}: must be in (0, 1]")
+    if args.ds_temperature is not None:
+        _positive("--ds-temperature", args.ds_temperature)
+    if args.ds_threshold is not None and not 0 <= args.ds_threshold < 1:
+        raise InputError(
+            f"--ds-threshold {args.ds_threshold}: must be in [0, 1) (a match is kept when "
+            "its dual-softmax probability exceeds it)"
+        )
+    _learned_options([], args)  # --input-size, --input-scale, --nms-radius, --threads
+    if action == "rotation":
+        if args.count < 1:
+            raise InputError(f"--count {args.count}: need at least 1 frame")
+        _positive("--angle-step", args.angle_step, " (degrees)")
+        _positive("--eps", args.eps, " (px)")
+    elif action == "pose":
+        _at_least("--every", args.every, 1)
+        parse_size(args.size, "--size")
+        _at_least("--gaps", args.gaps, 1, " (frames)")
+        _at_least("--step", args.step, 1)
+        for r in args.rolls:
+            if not math.isfinite(r):
+                raise InputError(f"--rolls {r}: must be a finite angle (degrees)")
+        _positive("--thresholds", args.thresholds, " (degrees)")
+        _positive("--ransac-px", args.ransac_px, " (px)")
+    elif action == "tracking":
+        if args.synthetic_frames < 21:
+            raise InputError(
+                f"--synthetic-frames {args.synthetic_frames}: need at least 21 "
+                "(two labelled frames)"
+            )
+        parse_size(args.synthetic_size, "--synthetic-size")
+        _at_least("--seed", args.seed, 0)
+        if not args.synthetic:
+            if not args.data:
+                raise InputError("eval tracking: give a SuPeR folder DATA or --synthetic DIR")
+            if not Path(args.data).is_dir():
+                what = "not a folder" if Path(args.data).exists() else "no such folder"
+                raise InputError(
+                    f"{args.data}: {what} (DATA is a SuPeR folder: rgb/{{:06d}}-left.png "
+                    "and a labels pickle)"
+                )
 
 
 # ---- helpers ----------------------------------------------------------------------------
@@ -221,23 +320,16 @@ def _machine() -> str:
 
 
 def _methods(args):
-    from ride_vo.errors import InputError
     from ride_vo.eval.methods import expand_methods
 
-    if args.max_keypoints < 1:
-        raise InputError(f"--max-keypoints {args.max_keypoints}: must be >= 1")
     ms = expand_methods(
         args.features, args.matchers, args.sift_ratio, max_keypoints=args.max_keypoints
     )
     ms = _learned_options(ms, args)
     mo: dict = {"ratio": {}, "dual_softmax": {}}
     if args.ratio is not None:
-        if not 0 < args.ratio <= 1:
-            raise InputError(f"--ratio {args.ratio}: must be in (0, 1]")
         mo["ratio"]["ratio"] = args.ratio
     if args.ds_temperature is not None:
-        if args.ds_temperature <= 0:
-            raise InputError(f"--ds-temperature {args.ds_temperature}: must be positive")
         mo["dual_softmax"]["temperature"] = args.ds_temperature
     if args.ds_threshold is not None:
         mo["dual_softmax"]["threshold"] = args.ds_threshold
@@ -361,14 +453,9 @@ def _finish(out: Path, md: str, payload: dict) -> str:
 def _rotation(args, out: Path) -> str:
     import numpy as np
 
-    from ride_vo.errors import InputError
     from ride_vo.eval.report import md_table, plot_rotation_curve
     from ride_vo.eval.rotation import rotation_benchmark
 
-    if args.count < 1:
-        raise InputError(f"--count {args.count}: need at least 1 frame")
-    if args.angle_step <= 0:
-        raise InputError(f"--angle-step {args.angle_step}: must be positive")
     images = _rotation_images(args)
     angles = list(np.arange(0.0, 360.0 - 1e-9, args.angle_step))
     methods = _methods(args)
@@ -457,13 +544,18 @@ def _pose(args, out: Path) -> str:
         pose_pivot,
     )
 
-    pairs, nums, truth = [], [], ""
+    pairs, nums, truth, why = [], [], "", []
     for data in args.data:
-        got, n_used, truth = _pose_pairs(args, data)
+        got, n_used, truth, reason = _pose_pairs(args, data)
         pairs += got
         nums += n_used
+        if not got and reason:
+            why.append(reason if len(args.data) == 1 else f"{data}: {reason}")
     if not pairs:
-        raise InputError(f"{' '.join(args.data)}: no pairs in frames {args.frames or 'all'}")
+        raise InputError(
+            f"{' '.join(args.data)}: no {args.pairs} pairs in frames {args.frames or 'all'}"
+            + (f": {'; '.join(why)}" if why else "")
+        )
     rolls = [float(r) for r in args.rolls]
     if rolls != [0.0]:
         pairs = [rolled_pair(p, r) for p in pairs for r in rolls]
@@ -545,7 +637,8 @@ def _pose(args, out: Path) -> str:
 
 
 def _pose_pairs(args, data: str):
-    """(pairs, frame numbers used, description of the truth) of one data folder."""
+    """(pairs, frame numbers used, description of the truth, why there is no pair or None)
+    of one data folder."""
     from ride_vo.datasets.base import Frame
     from ride_vo.errors import InputError
     from ride_vo.eval.data import open_eval_sequence, parse_range
@@ -558,27 +651,46 @@ def _pose_pairs(args, data: str):
         if not calib.is_stereo:
             raise InputError(f"{data}: stereo pairs need a stereo calibration")
         frames = (Frame(n, 0.0, seq.left(n), seq.right(n)) for n in nums)
-        return stereo_pairs(frames, calib), nums, "stereo calibration (left -> right)"
+        pairs = stereo_pairs(frames, calib)
+        reason = None if pairs else "no frame has a right image"
+        return pairs, nums, "stereo calibration (left -> right)", reason
     if args.pairs == "keyframe":
-        try:
-            w, h = (int(v) for v in args.size.lower().split("x"))
-        except ValueError:
-            raise InputError(f"--size {args.size!r}: want WxH") from None
+        w, h = parse_size(args.size, "--size")
         pos = [seq.numbers.index(n) for n in nums]
+        with_depth, with_pose = set(), set()
+
+        def load(i):
+            f = seq.seq[pos[i]]
+            if getattr(f, "depth_mm", None) is not None:
+                with_depth.add(i)
+            if getattr(f, "T_wc", None) is not None:
+                with_pose.add(i)
+            return f
+
         pairs = keyframe_pairs(
-            lambda i: seq.seq[pos[i]],
+            load,
             len(pos),
             calib.K_left,
             calib.D_left,
-            every=max(1, args.every),
+            every=args.every,
             size=(w, h),
             name=f"{Path(data).name}:",
         )
-        return pairs, nums, "frame poses; pairs by point-cloud overlap 40-95% (paper)"
+        both = len(with_depth & with_pose)
+        if both < 2:
+            reason = (
+                f"keyframe pairs need per-frame depth and poses: {len(with_depth)} of "
+                f"{len(pos)} frames have depth, {len(with_pose)} a pose"
+            )
+        else:
+            reason = (
+                f"no two of the {both} frames with depth and pose overlap by 40-95% "
+                f"(every {args.every}-th frame as the first)"
+            )
+        truth = "frame poses; pairs by point-cloud overlap 40-95% (paper)"
+        return pairs, nums, truth, None if pairs else reason
     if not seq.poses:
         raise InputError(f"{data}: temporal pairs need ground-truth poses (--gt FILE)")
-    if any(g < 1 for g in args.gaps):
-        raise InputError("--gaps: must be >= 1")
     imgs = [seq.left(n) for n in nums]
     pairs = temporal_pairs(
         imgs,
@@ -587,9 +699,16 @@ def _pose_pairs(args, data: str):
         calib.D_left,
         gaps=args.gaps,
         names=[str(n) for n in nums],
-        step=max(1, args.step),
+        step=args.step,
     )
-    return pairs, nums, f"ground-truth poses ({args.gt or 'the sequence'})"
+    reason = None
+    if not pairs:
+        posed = sum(seq.poses.get(n) is not None for n in nums)
+        reason = (
+            f"{posed} of {len(nums)} frames have a ground-truth pose; a pair needs two posed "
+            f"frames --gaps {' '.join(str(g) for g in args.gaps)} apart"
+        )
+    return pairs, nums, f"ground-truth poses ({args.gt or 'the sequence'})", reason
 
 
 # ---- tracking ---------------------------------------------------------------------------
@@ -605,12 +724,7 @@ def _tracking(args, out: Path) -> str:
     from ride_vo.eval.report import md_table, plot_tracking
 
     if args.synthetic:
-        try:
-            w, h = (int(v) for v in args.synthetic_size.lower().split("x"))
-        except ValueError:
-            raise InputError(f"--synthetic-size {args.synthetic_size!r}: want WxH") from None
-        if args.synthetic_frames < 21:
-            raise InputError("--synthetic-frames: need at least 21 (two labelled frames)")
+        w, h = parse_size(args.synthetic_size, "--synthetic-size")
         if args.synthetic_kind == "render":
             T.write_synth_super(
                 args.synthetic, n_frames=args.synthetic_frames, size=(w, h), seed=args.seed
@@ -620,11 +734,15 @@ def _tracking(args, out: Path) -> str:
                 args.synthetic, size=(w, h), n_frames=args.synthetic_frames, seed=args.seed
             )
         data = Path(args.synthetic)
-    elif args.data:
-        data = Path(args.data)
     else:
-        raise InputError("eval tracking: give a SuPeR folder DATA or --synthetic DIR")
-    labels = T.read_labels(args.labels or T.find_labels(data))
+        data = Path(args.data)
+    labels_path = Path(args.labels) if args.labels else T.find_labels(data)
+    labels = T.read_labels(labels_path)
+    T.check_labels(
+        labels,
+        labels_path,
+        hint="; try a larger --synthetic-size" if args.synthetic else "",
+    )
 
     def frames(key):
         img, err = read_image(T.frame_path(data, key), cv2.IMREAD_GRAYSCALE)
@@ -681,8 +799,8 @@ def _traj(args, out: Path) -> str:
     from ride_vo.eval.report import md_table
     from ride_vo.eval.traj import evaluate_trajectory, load_trajectory, plot_trajectories
 
-    est = load_trajectory(args.est)
-    gt = load_trajectory(args.gt)
+    est = load_trajectory(args.est, role="estimate")
+    gt = load_trajectory(args.gt, role="ground truth")
     r = evaluate_trajectory(est, gt, args.align, args.max_diff, args.rpe_delta)
     plot_trajectories(r, out / "trajectory.png", title=Path(args.est).name)
     md = _header(

@@ -56,16 +56,22 @@ def parse_range(text: str | None, numbers: list[int]) -> list[int]:
     if not text:
         return list(numbers)
     want: set[int] = set()
-    try:
-        for part in text.split(","):
-            part = part.strip()
+    for part in text.split(","):
+        part = part.strip()
+        try:
             if "-" in part:
-                a, b = part.split("-", 1)
-                want.update(range(int(a), int(b) + 1))
+                a, b = (int(v) for v in part.split("-", 1))
             elif part:
-                want.add(int(part))
-    except ValueError:
-        raise InputError(f"--frames {text!r}: expected ranges like 101-191 or 1,5,9") from None
+                a = b = int(part)
+            else:
+                continue
+        except ValueError:
+            raise InputError(f"--frames {text!r}: expected ranges like 101-191 or 1,5,9") from None
+        if a > b:
+            raise InputError(
+                f"--frames {text}: range {part} is reversed (start {a} > end {b}); write {b}-{a}"
+            )
+        want.update(range(a, b + 1))
     out = [n for n in numbers if n in want]
     if not out:
         raise InputError(f"--frames {text}: no such frames (have {numbers[0]}..{numbers[-1]})")

@@ -181,9 +181,9 @@ def plot_tracking(results: dict, path: str | Path) -> None:
     for k, label in enumerate(labels):
         pp = np.asarray(results[label]["per_point"], float)
         x = np.arange(len(pp)) + (k - (n - 1) / 2) * 0.8 / max(n, 1)
-        ax.bar(
-            x, pp, width=0.8 / max(n, 1), label=f"{label} (mean {results[label]['mean_error']:.4f})"
-        )
+        mean = results[label]["mean_error"]  # None: no valid label to score
+        mean = "n/a" if mean is None else f"{mean:.4f}"
+        ax.bar(x, pp, width=0.8 / max(n, 1), label=f"{label} (mean {mean})")
     ax.set_xticks(range(max(len(r["per_point"]) for r in results.values())))
     ax.set_xlabel("tracked point")
     ax.set_ylabel("mean error / image height")

@@ -41,6 +41,9 @@ def frame_path(folder: str | Path, key: str | int) -> Path:
 def find_labels(folder: str | Path) -> Path:
     """The labels pickle of a SuPeR folder: the one ``*.pkl``/``*.pickle`` file in it."""
     folder = Path(folder)
+    if not folder.is_dir():
+        what = "not a folder" if folder.exists() else "no such folder"
+        raise InputError(f"{folder}: {what} (want a SuPeR folder with a labels pickle)")
     cands = sorted(list(folder.glob("*.pkl")) + list(folder.glob("*.pickle")))
     if not cands:
         raise InputError(f"{folder}: no labels file (*.pkl) in the SuPeR folder")
@@ -67,13 +70,53 @@ def read_labels(path: str | Path) -> dict[str, np.ndarray]:
         obj = obj["gt"]
     if not isinstance(obj, dict) or not obj:
         raise InputError(f"{path}: expected a dict of frame -> (N, 3) labels")
+    frame = {}
+    for k in obj:
+        try:
+            frame[k] = int(k)  # '000010' or 10
+        except (TypeError, ValueError, OverflowError):
+            raise InputError(
+                f"{path}: label key {k!r} is not a frame number (want e.g. '000010')"
+            ) from None
+        if frame[k] < 0:
+            raise InputError(f"{path}: label key {k!r} is a negative frame number")
     out = {}
-    for k in sorted(obj, key=lambda s: int(s)):
-        a = np.asarray(obj[k], np.float64)
+    for k in sorted(obj, key=frame.__getitem__):
+        try:
+            a = np.asarray(obj[k], np.float64)
+        except (TypeError, ValueError):
+            v = repr(obj[k])
+            v = v if len(v) <= 40 else v[:37] + "..."
+            raise InputError(
+                f"{path}: labels of frame {k!r} are not numbers ({v}); want (N, 3) x, y, w"
+            ) from None
         if a.ndim != 2 or a.shape[1] not in (2, 3):
             raise InputError(f"{path}: labels of frame {k!r} have shape {a.shape}, want (N, 3)")
         out[str(k)] = a
     return out
+
+
+def check_labels(labels: dict[str, np.ndarray], path: str | Path, hint: str = "") -> None:
+    """An InputError naming ``path`` unless the protocol has something to score: two
+    labelled frames or more, and a point valid (:func:`labels_xy`) in the reference (first)
+    frame and in a later one, with as many points in every frame. ``hint`` ends the
+    message of the last case."""
+    keys = list(labels)
+    if len(keys) < 2:
+        raise InputError(f"{path}: only one labelled frame; tracking needs at least two")
+    n = len(labels[keys[0]])
+    for k in keys[1:]:
+        if len(labels[k]) != n:
+            raise InputError(
+                f"{path}: frame {k!r} has {len(labels[k])} labelled points, the reference "
+                f"frame {keys[0]!r} {n}"
+            )
+    _, ref_ok = labels_xy(labels[keys[0]])
+    if not any((labels_xy(labels[k])[1] & ref_ok).any() for k in keys[1:]):
+        raise InputError(
+            f"{path}: no valid labels to score: no point is labelled (x > 0, y > 0, w != 0) "
+            f"in both the reference frame {keys[0]!r} and a later frame{hint}"
+        )
 
 
 def labels_xy(h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

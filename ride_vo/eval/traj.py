@@ -25,29 +25,62 @@ class Trajectory:
     source: str
 
 
-def load_trajectory(path: str | Path, unit_mm: bool | None = None) -> Trajectory:
-    """Read a trajectory from a TUM file, a run output folder or a sequence with truth."""
-    from ride_vo.datasets.ground_truth import read_ground_truth
+def load_trajectory(
+    path: str | Path, unit_mm: bool | None = None, role: str | None = None
+) -> Trajectory:
+    """Read a trajectory from a TUM file, a run output folder or a sequence with truth.
 
+    ``role`` (e.g. ``"estimate"``, ``"ground truth"``) starts the error messages, which
+    then name the file for what it is."""
     path = Path(path)
     if path.is_file():
-        gt = read_ground_truth(path, unit_mm=unit_mm)
+        gt = _read_tum(path, unit_mm, role)
         return Trajectory(gt.timestamps, gt.T_wc, f"TUM file {path}")
+    lead = f"{role} " if role else ""
     if path.is_dir():
         from ride_vo.outputs import TRAJECTORY
 
         if (path / TRAJECTORY).is_file():
-            gt = read_ground_truth(path / TRAJECTORY, unit_mm=unit_mm)
+            gt = _read_tum(path / TRAJECTORY, unit_mm, role)
             return Trajectory(gt.timestamps, gt.T_wc, f"run output {path / TRAJECTORY}")
         from ride_vo.datasets import open_sequence
 
         seq = open_sequence(path)
         got = seq.ground_truth()
         if got is None:
-            raise InputError(f"{path}: sequence has no ground-truth poses")
+            raise InputError(f"{lead}{path}: sequence has no ground-truth poses")
         stamps, poses = got
         return Trajectory(np.asarray(stamps), np.asarray(poses), f"ground truth of {path}")
-    raise InputError(f"{path}: no such trajectory file or folder")
+    raise InputError(f"{lead}{path}: no such trajectory file or folder")
+
+
+def _read_tum(path: Path, unit_mm: bool | None, role: str | None):
+    """:func:`~ride_vo.datasets.ground_truth.read_ground_truth`, its messages (which call
+    every file "ground truth") starting with ``role`` instead."""
+    from ride_vo.datasets.ground_truth import read_ground_truth
+
+    try:
+        return read_ground_truth(path, unit_mm=unit_mm)
+    except InputError as e:
+        if not role:
+            raise
+        msg = str(e)
+        msg = msg[len("ground truth ") :] if msg.startswith("ground truth ") else msg
+        raise InputError(f"{role} {msg}") from None
+
+
+def check_association(max_diff_s: float, rpe_delta: int) -> None:
+    """An InputError unless ``max_diff_s`` (the timestamp tolerance, s) is a positive finite
+    number and ``rpe_delta`` (the RPE step, frames) an integer >= 1."""
+    import math
+
+    if not (math.isfinite(max_diff_s) and max_diff_s > 0):
+        raise InputError(
+            f"--max-diff {max_diff_s}: must be positive and finite (seconds of timestamp "
+            "difference)"
+        )
+    if int(rpe_delta) != rpe_delta or rpe_delta < 1:
+        raise InputError(f"--rpe-delta {rpe_delta}: must be >= 1 (frames)")
 
 
 def evaluate_trajectory(
@@ -64,6 +97,7 @@ def evaluate_trajectory(
     align = align.lower()
     if align not in ("se3", "sim3", "none"):
         raise InputError(f"--align {align}: choose se3, sim3 or none")
+    check_association(max_diff_s, rpe_delta)
     return trajectory_errors(
         est.stamps,
         est.T_wc,
