@@ -153,3 +153,20 @@ def test_run_with_a_binary_ground_truth_file(tmp_path, capsys):
     rc = main(["run", str(root), "--features", "orb", "--frames", "0:3", "--no-record", "-q",
                "--ground-truth", str(gt), "-o", str(tmp_path / "out")])  # fmt: skip
     _one_line_error(capsys, rc, "not a text TUM trajectory")
+
+
+def test_synth_never_mixes_a_new_sequence_with_old_files(tmp_path, capsys):
+    out = tmp_path / "s"
+    args = ["synth", str(out), "--frames", "2", "--size", "48x40", "-q"]
+    assert main([*args, "--jpeg"]) == 0
+    assert sorted(p.suffix for p in (out / "left").iterdir()) == [".jpg", ".jpg"]
+    _one_line_error(capsys, main(args), "the folder is not empty", "add --overwrite")
+    assert main([*args, "--overwrite"]) == 0  # the earlier sequence replaced, not mixed
+    assert sorted(p.suffix for p in (out / "left").iterdir()) == [".png", ".png"]
+    other = tmp_path / "mine"
+    other.mkdir()
+    (other / "notes.txt").write_text("keep me")
+    _one_line_error(capsys, main(["synth", str(other), "--frames", "2", "-q"]), "not empty")
+    rc = main(["synth", str(other), "--frames", "2", "-q", "--overwrite"])
+    _one_line_error(capsys, rc, "holds notes.txt: not removing it")
+    assert (other / "notes.txt").read_text() == "keep me"

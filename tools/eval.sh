@@ -160,7 +160,7 @@ if [ "$PROTOCOL" = full ]; then
     --features $POSE
   KF="$OUT/synth_keyframe/dataset_synth/keyframe_1"
   if wanted keyframe_synth && [ ! -d "$KF" ]; then  # the generated keyframe of RESULTS 2b
-    .venv/bin/ride-vo synth "$OUT/synth_keyframe" --frames 60 --seed 3 --motion gentle \
+    .venv/bin/ride-vo synth "$OUT/synth_keyframe" --frames 60 --seed 3 --motion gentle --overwrite \
       --format scared -q > "$OUT/synth_keyframe.log" 2>&1
   fi
   step keyframe_synth eval pose "$KF" --pairs keyframe --every 10 \

@@ -13,7 +13,7 @@ else
     sample=runs/quickstart_synth
     if [ ! -f "$sample/groundtruth.txt" ]; then
         echo "no sample in sequences/: rendering a synthetic one into $sample"
-        .venv/bin/ride-vo synth "$sample" --frames 30 --size 320x256 --no-depth -q
+        .venv/bin/ride-vo synth "$sample" --frames 30 --size 320x256 --no-depth -q --overwrite
     fi
     .venv/bin/ride-vo run "$sample" "$@"
 fi

@@ -4,12 +4,13 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 HELP = "render a synthetic endoscopic stereo sequence with exact poses and depth"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("out_dir", help="output folder (created)")
+    p.add_argument("out_dir", help="output folder (created; must be new or empty)")
     p.add_argument("--frames", type=int, default=100, help="number of stereo frames (100)")
     p.add_argument("--size", default="640x512", help="image size WxH (640x512)")
     p.add_argument("--seed", type=int, default=0, help="random seed: same seed, same sequence (0)")
@@ -28,6 +29,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-depth", action="store_true", help="do not write depth / scene points")
     p.add_argument("--fps", type=float, default=5.0, help="frame rate of the timestamps (5)")
     p.add_argument("--distortion", action="store_true", help="add radial lens distortion")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the sequence an earlier `ride-vo synth` wrote into OUT_DIR (a folder "
+        "holding anything else is never removed)",
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
 
@@ -41,6 +48,38 @@ def _size(text: str) -> tuple[int, int]:
     if w < 16 or h < 16:
         raise InputError(f"--size {text!r}: at least 16x16")
     return w, h
+
+
+# what `ride-vo synth` writes at the top of its folder, per format (SCARED: one subfolder)
+WRITTEN = {
+    "folder": {"left", "right", "depth", "endoscope_calibration.yaml", "synth.json",
+               "groundtruth.txt", "times.txt"},
+    "scared": {"dataset_synth"},
+}  # fmt: skip
+
+
+def _clear_output(out: Path, overwrite: bool) -> None:
+    """A new sequence never mixes with old files: OUT_DIR must be new or empty, or, with
+    ``overwrite``, hold only what an earlier synth wrote (then that is removed)."""
+    import shutil
+
+    from ride_vo.errors import InputError
+
+    if not out.is_dir() or not any(out.iterdir()):
+        return
+    names = {p.name for p in out.iterdir()}
+    earlier = any(names <= written for written in WRITTEN.values())
+    if not overwrite:
+        hint = " or add --overwrite to replace the earlier synth sequence there" if earlier else ""
+        raise InputError(f"{out}: the folder is not empty; choose a new folder{hint}")
+    if not earlier:
+        other = sorted(names - set().union(*WRITTEN.values()))
+        raise InputError(
+            f"{out}: --overwrite replaces only an earlier synth sequence, and the folder also "
+            f"holds {', '.join(other[:5])}{' ...' if len(other) > 5 else ''}: not removing it"
+        )
+    for p in out.iterdir():
+        shutil.rmtree(p) if p.is_dir() else p.unlink()
 
 
 def main(args: argparse.Namespace) -> int:
@@ -58,6 +97,7 @@ def main(args: argparse.Namespace) -> int:
         raise InputError(f"--fps {args.fps}: must be positive")
     if args.seed < 0:
         raise InputError(f"--seed {args.seed}: must be at least 0")
+    _clear_output(Path(args.out_dir), args.overwrite)
     cfg = SynthConfig(
         frames=args.frames,
         size=_size(args.size),
