@@ -170,3 +170,17 @@ def test_synth_never_mixes_a_new_sequence_with_old_files(tmp_path, capsys):
     rc = main(["synth", str(other), "--frames", "2", "-q", "--overwrite"])
     _one_line_error(capsys, rc, "holds notes.txt: not removing it")
     assert (other / "notes.txt").read_text() == "keep me"
+
+
+@pytest.mark.parametrize("flag", ["-o", "--markdown"])
+def test_bench_run_checks_its_outputs_before_running(flag, tmp_path, capsys):
+    root, _ = make_sequence(tmp_path / "seq", n_frames=3)
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    rc = main(["bench", "run", str(root), "--frames", "0:3", "--features", "orb",
+               flag, str(blocker / "b.json")])  # fmt: skip
+    _one_line_error(capsys, rc, f"bench run: {flag} {blocker / 'b.json'}: cannot write there")
+    rc = main(
+        ["bench", "run", str(root), "--frames", "0:3", "--features", "orb", flag, str(tmp_path)]
+    )
+    _one_line_error(capsys, rc, "cannot write there (is a folder)")

@@ -279,6 +279,23 @@ def markdown_table(result: dict) -> str:
     return "\n".join(lines)
 
 
+def _check_writable(path: Path, flag: str) -> None:
+    """InputError unless ``path`` can be written (its folder made if need be)."""
+    from ride_vo.errors import InputError
+
+    probe = path.with_name(path.name + ".probe")
+    try:
+        if path.is_dir():
+            raise IsADirectoryError(21, "is a folder", str(path))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise InputError(
+            f"bench run: {flag} {path}: cannot write there ({e.strerror or e})"
+        ) from None
+
+
 def main(args: argparse.Namespace) -> int:
     from ride_vo.datasets import open_sequence
 
@@ -291,6 +308,9 @@ def main(args: argparse.Namespace) -> int:
     # the current tree's names, types and ranges, before any run (a --baseline checkout
     # ignores a setting it does not have)
     TrackerConfig.from_dict({**settings, **against})
+    for flag, out in (("-o", args.output), ("--markdown", args.markdown)):
+        if out:  # before the runs, not after them: a bench can take many minutes
+            _check_writable(Path(out), flag)
     if args.baseline is not None and not (Path(args.baseline) / "ride_vo").is_dir():
         from ride_vo.errors import InputError
 

@@ -202,7 +202,7 @@ def trajectory_errors(
 
             raise InputError(
                 f"cannot align the trajectories ({e}): positions are degenerate "
-                "(too few or collinear); try --align none"
+                "(too few or collinear); `ride-vo eval traj --align none` scores them unaligned"
             ) from None
     ape = metrics.APE(metrics.PoseRelation.translation_part)
     ape.process_data((gt_a, est_aligned))
