@@ -146,3 +146,176 @@ def test_checkpoint_of_the_trainer_layout_loads_with_its_info(tmp_path):
     torch.save(ck, tmp_path / "t.pt")
     loaded = ex.load_checkpoint(tmp_path / "t.pt")
     assert loaded.checkpoint_info == {"iteration": 50, "best": [0.5, 10]}
+
+
+# ---- bad input to ``ride-vo export``: one line, exit 2, nothing written ------------------
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
+    ex.save_checkpoint(_trained_like(), path)
+    return path
+
+
+def _files(folder) -> dict:
+    return {p.name: p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def _one_line_error(capsys, *words) -> str:
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "internal error" not in err, err
+    assert err.startswith("ride-vo export: error: "), err
+    assert len(err.strip().splitlines()) == 1, err
+    for w in words:
+        assert w in err, err
+    return err
+
+
+@pytest.mark.parametrize(
+    "config, words",
+    [
+        ({"name": "nope"}, ["missing 'fields'"]),
+        ({"fields": "abc"}, ["'fields'"]),
+        ({"group_order": 0}, ["'group_order'"]),
+        ({"fields": [1, 1, 2]}, ["'fields'"]),
+        ({"head_fields": -2}, ["'head_fields'"]),
+    ],
+)
+def test_cli_export_refuses_a_checkpoint_with_a_bad_network_config(tmp_path, capsys, config, words):
+    base = build_model("ride-tiny").config.to_dict()
+    ck = tmp_path / "bad.pt"
+    cfg = config if "name" in config else {**base, **config}
+    torch.save({"config": cfg, "model": build_model("ride-tiny").state_dict()}, ck)
+    out = tmp_path / "out"
+    out.mkdir()
+    assert cli_main(["export", str(ck), "-o", str(out / "x.onnx")]) == 2
+    _one_line_error(capsys, str(ck), "configuration", *words)
+    assert not list(out.iterdir())
+
+
+def test_cli_export_refuses_an_opset_the_exporter_does_not_support(tmp_path, capsys):
+    from ride_vo.commands.export import max_opset
+
+    high = max_opset()
+    assert high is not None and high >= 17
+    for opset in (high + 1, 999):
+        args = ["export", "--random", "ride-tiny", "-o", str(tmp_path / "x.onnx")]
+        assert cli_main([*args, "--opset", str(opset)]) == 2
+        _one_line_error(capsys, f"--opset {opset}", f"17-{high}")
+    assert cli_main(["export", "--random", "ride-tiny", "--opset", "13"]) == 2
+    _one_line_error(capsys, "--opset 13")
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize(
+    "flag, value", [("--std", "0"), ("--std", "-1"), ("--std", "nan"), ("--mean", "inf")]
+)
+def test_cli_export_refuses_a_meaningless_input_normalisation(tmp_path, capsys, flag, value):
+    args = ["export", "--random", "ride-tiny", "-o", str(tmp_path / "x.onnx"), flag, value]
+    assert cli_main(args) == 2
+    _one_line_error(capsys, flag)
+    assert not list(tmp_path.iterdir())
+
+
+def test_cli_export_an_onnx_input_is_split_beside_itself_and_refuses_o(tmp_path, capsys):
+    src = ex.export_random("ride-tiny", tmp_path / "m.onnx", sparse_head=False)
+    before = _files(tmp_path)
+    # -o without --int8 wrote nothing and said nothing (exit 0): now one line naming -o
+    assert cli_main(["export", str(src), "-o", str(tmp_path / "y.onnx")]) == 2
+    _one_line_error(capsys, "-o", "m.trunk.onnx", "--int8")
+    assert _files(tmp_path) == before
+    # without -o it is split as is, beside itself (as the help and docs say)
+    assert cli_main(["export", str(src)]) == 0
+    assert (tmp_path / "m.trunk.onnx").is_file() and (tmp_path / "m.head.onnx").is_file()
+
+
+@pytest.fixture
+def calibration_folder(tmp_path):
+    import cv2
+
+    folder = tmp_path / "calib"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for k in range(1, 4):
+        img = cv2.GaussianBlur((rng.random((96, 128)) * 255).astype(np.uint8), (5, 5), 1.5)
+        cv2.imwrite(str(folder / f"frame_{k:05d}.png"), img)
+    return folder
+
+
+@pytest.mark.parametrize(
+    "bad, words",
+    [
+        (["--int8", "{missing}"], ["--int8", "not a folder"]),
+        (["--int8", "{empty}"], ["--int8", "no images"]),
+        (["--int8", "{unreadable}", "--calibration-frames", "1-1"], ["--int8", "cannot read"]),
+        (["--int8", "{calib}", "--calibration-frames", "abc"], ["--calibration-frames"]),
+        (["--int8", "{calib}", "--calibration-frames", "3-1"], ["--calibration-frames"]),
+        (["--int8", "{calib}", "--calibration-frames", "0-2"], ["--calibration-frames"]),
+        (["--int8", "{calib}", "--calibration-frames", "1-9"], ["--calibration-frames", "1-3"]),
+        (
+            ["--int8", "{calib}", "--calibration-frames", "1-3", "--calibration-count", "0"],
+            ["--calibration-count"],
+        ),
+        (
+            ["--int8", "{calib}", "--calibration-frames", "1-3", "--calibration-size", "-1"],
+            ["--calibration-size"],
+        ),
+        (
+            ["--int8", "{calib}", "--calibration-frames", "1-3", "--calibration-size", "20"],
+            ["--calibration-size", "small"],
+        ),
+    ],
+)
+@pytest.mark.parametrize("with_o", [True, False])
+def test_cli_export_a_bad_int8_argument_leaves_the_outputs_untouched(
+    tmp_path, capsys, monkeypatch, tiny_checkpoint, calibration_folder, bad, words, with_o
+):
+    """Every --int8 argument is checked before the fp32 model is written: a bad one used
+    to overwrite the existing <config>.onnx (without -o the package's own) first."""
+    models = tmp_path / "models"
+    models.mkdir()
+    # without -o the model goes to $RIDE_VO_MODEL_DIR: never the package's ride_vo/models/
+    monkeypatch.setenv("RIDE_VO_MODEL_DIR", str(models))
+    for name in ("ride-tiny.onnx", "ride-tiny.json", "ride-tiny.int8.onnx", "ride-tiny.int8.json"):
+        (models / name).write_text(f"existing {name}\n")
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "unreadable").mkdir()
+    (tmp_path / "unreadable" / "frame_00001.png").write_text("not a png")
+    where = {
+        "missing": tmp_path / "missing",
+        "empty": tmp_path / "empty",
+        "unreadable": tmp_path / "unreadable",
+        "calib": calibration_folder,
+    }
+    bad = [a.format(**where) for a in bad]
+    before = _files(models)
+    args = ["export", str(tiny_checkpoint), *bad]
+    if with_o:
+        args += ["-o", str(models / "ride-tiny.onnx")]
+    assert cli_main(args) == 2
+    _one_line_error(capsys, *words)
+    assert _files(models) == before
+
+
+def test_cli_export_int8_of_an_onnx_input_refuses_to_overwrite_it(
+    tmp_path, capsys, calibration_folder
+):
+    src = ex.export_random("ride-tiny", tmp_path / "m.onnx", sparse_head=False)
+    before = _files(tmp_path)
+    args = ["export", str(src), "--int8", str(calibration_folder), "--calibration-frames", "1-3"]
+    assert cli_main([*args, "-o", str(src)]) == 2
+    _one_line_error(capsys, "-o", "input model itself")
+    assert _files(tmp_path) == before
+
+
+def test_cli_export_checkpoint_with_int8_writes_both(tmp_path, tiny_checkpoint, calibration_folder):
+    out = tmp_path / "out" / "x.onnx"
+    args = ["export", str(tiny_checkpoint), "-o", str(out), "--int8", str(calibration_folder),
+            "--calibration-frames", "1-3", "--calibration-count", "2"]  # fmt: skip
+    assert cli_main(args) == 0
+    meta = json.loads((tmp_path / "out" / "x.int8.json").read_text())
+    assert meta["precision"] == "int8"
+    files = meta["quantization"]["calibration_frames"]["files"]
+    assert files == ["frame_00001.png", "frame_00003.png"]
+    assert out.is_file() and (tmp_path / "out" / "x.int8.onnx").is_file()

@@ -447,3 +447,132 @@ def test_bench_train_step_refuses_an_unknown_setting(tmp_path: Path):
     )  # fmt: skip
     assert r.returncode != 0
     assert "--set 'nope=1'" in r.stderr and "Traceback" not in r.stderr
+
+
+# ---- bad input to ``ride-vo train``: one line, exit 2 (3: not available), nothing written
+
+
+@pytest.fixture
+def train_cli(tmp_path: Path):
+    """(common arguments of a tiny run, its --out folder)."""
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(folder / f"f{i + 1}.png"), texture(i))
+    out = tmp_path / "run"
+    common = ["train", "--config", "ride-tiny", "--data", str(folder), "--out", str(out),
+              "--crop-size", str(CROP), "--batch", "1", "--val-every", "0", "--no-progress",
+              "--holdout-every", "0", "--block", "128", "--iterations", "1"]  # fmt: skip
+    return common, out
+
+
+def main_cli(argv: list[str]) -> int:
+    from ride_vo.cli import main
+
+    return main(argv)
+
+
+def _train_error(capsys, *words) -> str:
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "internal error" not in err, err
+    assert err.startswith("ride-vo train: error: "), err
+    assert len(err.strip().splitlines()) == 1, err
+    for w in words:
+        assert w in err, err
+    return err
+
+
+@pytest.mark.parametrize(
+    "bad, flag",
+    [
+        (["--rotation", "-10"], "--rotation"),
+        (["--rotation", "181"], "--rotation"),
+        (["--rotation", "nan"], "--rotation"),
+        (["--seed", "-1"], "--seed"),
+        (["--block", "0"], "--block"),
+        (["--log-every", "0"], "--log-every"),
+        (["--lambda-o", "nan"], "--lambda-o"),
+        (["--lambda-o", "-1"], "--lambda-o"),
+        (["--lr", "0"], "--lr"),
+        (["--lr", "inf"], "--lr"),
+        (["--warmup", "-5"], "--warmup"),
+        (["--lr-min", "1"], "--lr-min"),
+        (["--lr-min=-0.00001"], "--lr-min"),
+        (["--schedule-start", "5", "--schedule-end", "2"], "--schedule-end"),
+        (["--schedule-start", "-1"], "--schedule-start"),
+        (["--schedule-end", "-1"], "--schedule-end"),
+        (["--schedule-cycle", "-3"], "--schedule-cycle"),
+        (["--time-limit", "-1"], "--time-limit"),
+        (["--time-limit", "inf"], "--time-limit"),
+        (["--snapshot-every", "-1"], "--snapshot-every"),
+        (["--checkpoint-minutes", "nan"], "--checkpoint-minutes"),
+        (["--distill-weight", "nan"], "--distill-weight"),
+        (["--max-side", "-3"], "--max-side"),
+        (["--device", "foo"], "--device"),
+        (["--device", "meta"], "--device"),
+    ],
+)
+def test_cli_train_refuses_a_bad_option(train_cli, capsys, bad, flag):
+    common, out = train_cli
+    assert main_cli([*common, *bad]) == 2
+    _train_error(capsys, flag)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("spec", ["{d}:0-2", "{d}:-0", "{d}:0-"])
+def test_cli_train_data_frame_ranges_are_1_based(train_cli, capsys, spec):
+    common, out = train_cli
+    folder = common[common.index("--data") + 1]
+    assert main_cli([*common, "--data", spec.format(d=folder)]) == 2
+    _train_error(capsys, "--data", "1-based")
+    assert not out.exists()
+
+
+def test_cli_train_cuda_where_there_is_none_is_not_available(train_cli, capsys, monkeypatch):
+    common, out = train_cli
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    for device in ("cuda", "cuda:1"):
+        assert main_cli([*common, "--device", device]) == 3
+        _train_error(capsys, f"--device {device}", "CUDA is not available")
+    assert not out.exists()
+
+
+def _bad_checkpoints(folder: Path) -> dict[str, Path]:
+    folder.mkdir(exist_ok=True)
+    paths = {}
+    paths["garbage"] = folder / "garbage.pt"
+    paths["garbage"].write_text("not a checkpoint\n")
+    paths["no-config"] = folder / "no_config.pt"
+    torch.save({"model": {}, "iteration": 3}, paths["no-config"])
+    model = build_model("ride-tiny").state_dict()
+    paths["no-fields"] = folder / "no_fields.pt"
+    torch.save({"config": {"name": "nope"}, "model": model}, paths["no-fields"])
+    paths["group-order-0"] = folder / "g0.pt"
+    cfg = build_model("ride-tiny").config.to_dict()
+    torch.save({"config": {**cfg, "group_order": 0}, "model": model}, paths["group-order-0"])
+    return paths
+
+
+@pytest.mark.parametrize("kind", ["garbage", "no-config", "no-fields", "group-order-0"])
+def test_cli_train_refuses_a_bad_init_from_or_resume_checkpoint(
+    train_cli, capsys, tmp_path: Path, kind
+):
+    common, out = train_cli
+    bad = _bad_checkpoints(tmp_path / "bad")[kind]
+    assert main_cli([*common, "--init-from", str(bad)]) == 2
+    _train_error(capsys, "--init-from", str(bad))
+    assert not out.exists()
+    out.mkdir()
+    (out / "last.pt").write_bytes(bad.read_bytes())
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert main_cli([*common, "--resume"]) == 2
+    _train_error(capsys, "--resume", str(out / "last.pt"))
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
+def test_cli_train_without_validation_frames_says_so(train_cli, capsys):
+    common, out = train_cli
+    assert main_cli([*common, "--val-every", "1", "--log-every", "1"]) == 0
+    log = capsys.readouterr().out
+    assert "val @1: no validation pairs" in log and "(best)" not in log
+    assert (out / "last.pt").is_file()

@@ -15,7 +15,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "-o",
         "--output",
-        help="output .onnx path (default <config>.onnx where the extractors load from: $RIDE_VO_MODEL_DIR, else the package's ride_vo/models/)",
+        help="output .onnx path (default <config>.onnx where the extractors load from: "
+        "$RIDE_VO_MODEL_DIR, else the package's ride_vo/models/); with an .onnx CHECKPOINT "
+        "the path of its --int8 copy (its split is written beside it)",
     )
     p.add_argument(
         "--random",
@@ -30,9 +32,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="graph outputs: raw = score + unaligned fields, aligned in numpy at the keypoints "
         "(default, fastest); dense = score + orientation + aligned descriptors per pixel",
     )
-    p.add_argument("--opset", type=int, default=17, help="ONNX opset (>= 17, default 17)")
+    p.add_argument(
+        "--opset",
+        type=int,
+        default=17,
+        help="ONNX opset (default 17): from 17 up to the highest that the installed "
+        "torch's (TorchScript) exporter supports",
+    )
     p.add_argument("--mean", type=float, default=0.0, help="input mean after /255 (default 0)")
-    p.add_argument("--std", type=float, default=1.0, help="input std after /255 (default 1)")
+    p.add_argument("--std", type=float, default=1.0, help="input std after /255, > 0 (default 1)")
     p.add_argument(
         "--int8",
         metavar="IMAGES",
@@ -83,6 +91,99 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
+MIN_OPSET = 17
+
+
+def max_opset() -> int | None:
+    """The highest opset of torch's TorchScript ONNX exporter (the one ``export_onnx``
+    uses), or None where this torch does not say."""
+    try:
+        from torch.onnx import _constants
+    except ImportError:
+        return None
+    value = getattr(_constants, "ONNX_TORCHSCRIPT_EXPORTER_MAX_OPSET", None)
+    return int(value) if value is not None else None
+
+
+def check_arguments(args: argparse.Namespace) -> None:
+    """Every number of ``args`` in range (InputError naming the option), with --int8 its
+    calibration options too, before anything is read or written."""
+    import math
+
+    from ride_vo.errors import InputError
+
+    if not math.isfinite(args.mean):
+        raise InputError(f"export: --mean {args.mean:g}: must be a finite number")
+    if not (math.isfinite(args.std) and args.std > 0):
+        raise InputError(
+            f"export: --std {args.std:g}: must be a positive finite number (the input is "
+            "divided by it)"
+        )
+    if args.int8 is None:
+        return
+    if args.calibration_count < 1:
+        raise InputError(
+            f"export: --calibration-count {args.calibration_count}: must be at least 1"
+        )
+    if args.calibration_size < 0:
+        raise InputError(
+            f"export: --calibration-size {args.calibration_size}: must be 0 (native) or a "
+            "longest side in px"
+        )
+    frames_range(args.calibration_frames)
+
+
+def frames_range(frames: str) -> tuple[int, int]:
+    """``FIRST-LAST`` (1-based, inclusive) -> (FIRST, LAST); InputError otherwise."""
+    from ride_vo.errors import InputError
+
+    try:
+        a, b = (int(v) for v in frames.split("-"))
+    except ValueError:
+        raise InputError(
+            f"export --calibration-frames {frames!r}: expected FIRST-LAST (1-based)"
+        ) from None
+    if not 1 <= a <= b:
+        raise InputError(
+            f"export --calibration-frames {frames}: expected FIRST-LAST with 1 <= FIRST <= LAST"
+        )
+    return a, b
+
+
+def read_calibration(args: argparse.Namespace) -> list[tuple[Path, np.ndarray]]:
+    """The --int8 calibration frames (path, grayscale uint8), all read: every problem with
+    them is an InputError before any model file is written."""
+    import cv2
+
+    from ride_vo.errors import InputError
+
+    out = []
+    for p in calibration_images(Path(args.int8), args.calibration_frames, args.calibration_count):
+        img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise InputError(f"export --int8: {p}: cannot read the image")
+        out.append((p, img))
+    return out
+
+
+def check_calibration_size(
+    frames: list[tuple[Path, np.ndarray]], size: int, border: int, name: str
+) -> None:
+    """InputError when a calibration frame at --calibration-size ``size`` (0: native) is
+    too small for the network's ``border``, as the extractor would refuse it."""
+    from ride_vo.errors import InputError
+    from ride_vo.features.ride import net_input_size
+
+    for p, img in frames:
+        h, w = img.shape[:2]
+        nw, nh = net_input_size((w, h), size or None)
+        if nw <= 2 * border or nh <= 2 * border:
+            raise InputError(
+                f"export --calibration-size {size}: {p} ({w}x{h}) becomes {nw}x{nh}, too "
+                f"small for {name} (needs more than {2 * border} px per side)"
+            )
+
+
 def main(args: argparse.Namespace) -> int:
     from ride_vo.errors import InputError
 
@@ -93,7 +194,9 @@ def main(args: argparse.Namespace) -> int:
         return 0
     if (args.checkpoint is None) == (args.random is None):
         raise InputError("export: give either a CHECKPOINT or --random CONFIG")
-    if args.checkpoint is not None and str(args.checkpoint).endswith(".onnx"):
+    check_arguments(args)
+    onnx_input = args.checkpoint is not None and str(args.checkpoint).endswith(".onnx")
+    if onnx_input:
         if args.int8 is None and not args.sparse_head:
             raise InputError(
                 "export: an .onnx input is only for --int8 (quantising it) or splitting it"
@@ -101,14 +204,39 @@ def main(args: argparse.Namespace) -> int:
         src = Path(args.checkpoint)
         if not src.is_file():
             raise InputError(f"export: {src}: no such file")
+        if args.int8 is None and args.output is not None:
+            raise InputError(
+                f"export: -o {args.output}: without --int8 an .onnx input is split as is, "
+                f"beside itself ({src.stem}.trunk.onnx, {src.stem}.head.onnx, where the "
+                "extractor looks for them); -o names only the int8 copy: drop -o"
+            )
+        if args.output is not None and Path(args.output).resolve() == src.resolve():
+            raise InputError(
+                f"export: -o {args.output}: is the input model itself; the int8 copy needs "
+                "another path (default: <name>.int8.onnx beside it)"
+            )
+    elif args.opset < MIN_OPSET:
+        raise InputError(f"export: --opset {args.opset} is too old (need >= {MIN_OPSET})")
+    else:
+        high = max_opset()
+        if high is not None and args.opset > high:
+            raise InputError(
+                f"export: --opset {args.opset}: the installed torch exports opsets "
+                f"{MIN_OPSET}-{high} only"
+            )
+    # every --int8 argument and calibration frame before anything is written: a bad one
+    # must not leave the fp32 model (by default the package's own) overwritten
+    frames = read_calibration(args) if args.int8 is not None else None
+    if onnx_input:
+        # the frames as the extractor of this model sees them (refuses too small ones)
+        inputs = calibration_inputs(src, args, frames) if frames is not None else None
         if args.sparse_head and args.output is None:
             split_model(src)
-        if args.int8 is not None:
-            out = quantize_model(src, args, Path(args.output) if args.output else None)
+        if frames is not None:
+            out = Path(args.output) if args.output else None
+            out = quantize_model(src, args, out, frames, inputs)
             print(f"wrote {out} and {out.with_suffix('.json')}")
         return 0
-    if args.opset < 17:
-        raise InputError(f"export: --opset {args.opset} is too old (need >= 17)")
     from ride_vo.features import default_model_path
     from ride_vo.ride import export as ex
     from ride_vo.ride.network import get_config
@@ -118,6 +246,8 @@ def main(args: argparse.Namespace) -> int:
             cfg = get_config(args.random)
         except ValueError as exc:
             raise InputError(f"export: --random: {exc}") from None
+        if frames is not None:
+            check_calibration_size(frames, args.calibration_size, cfg.border, cfg.name)
         out = Path(args.output) if args.output else default_model_path(cfg.name)
         ex.export_random(
             cfg,
@@ -131,7 +261,10 @@ def main(args: argparse.Namespace) -> int:
         )
     else:
         model = ex.load_checkpoint(args.checkpoint)
-        out = Path(args.output) if args.output else default_model_path(model.config.name)
+        cfg = model.config
+        if frames is not None:
+            check_calibration_size(frames, args.calibration_size, cfg.border, cfg.name)
+        out = Path(args.output) if args.output else default_model_path(cfg.name)
         info = {"checkpoint": str(args.checkpoint)}
         ex.export_onnx(
             model,
@@ -145,7 +278,7 @@ def main(args: argparse.Namespace) -> int:
         )
     print(f"wrote {out} and {ex.sidecar_path(out)}")
     if args.int8 is not None:
-        q = quantize_model(out, args, None)
+        q = quantize_model(out, args, None, frames)
         print(f"wrote {q} and {q.with_suffix('.json')}")
     return 0
 
@@ -177,6 +310,9 @@ def int8_path(fp32_path: Path) -> Path:
     return fp32_path.with_name(fp32_path.stem + ".int8.onnx")
 
 
+CALIBRATION_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif")
+
+
 def calibration_images(folder: Path, frames: str, count: int) -> list[Path]:
     """``count`` image files spread evenly over 1-based frames FIRST-LAST of ``folder``
     (or of its ``left/``), in file-name order."""
@@ -185,16 +321,13 @@ def calibration_images(folder: Path, frames: str, count: int) -> list[Path]:
     d = folder / "left" if (folder / "left").is_dir() else folder
     if not d.is_dir():
         raise InputError(f"export --int8: {folder}: not a folder of images")
-    files = sorted(
-        p for p in d.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".bmp", ".tif")
-    )
-    try:
-        a, b = (int(v) for v in frames.split("-"))
-    except ValueError:
+    files = sorted(p for p in d.iterdir() if p.suffix.lower() in CALIBRATION_EXTS)
+    if not files:
         raise InputError(
-            f"export --calibration-frames {frames!r}: expected FIRST-LAST (1-based)"
-        ) from None
-    if not 1 <= a <= b <= len(files):
+            f"export --int8: {d}: no images ({', '.join(CALIBRATION_EXTS)}) to calibrate on"
+        )
+    a, b = frames_range(frames)
+    if b > len(files):
         raise InputError(
             f"export --calibration-frames {frames}: {d} has frames 1-{len(files)} only"
         )
@@ -204,30 +337,42 @@ def calibration_images(folder: Path, frames: str, count: int) -> list[Path]:
     return [files[i] for i in idx]
 
 
-def quantize_model(fp32: Path, args: argparse.Namespace, out: Path | None) -> Path:
-    """Static int8 (QDQ) copy of the fp32 ONNX ``fp32``, calibrated on the user's frames
-    as the extractor preprocesses them; records the calibration in the sidecar."""
-    import json
-
-    import cv2
-
-    from ride_vo.benchmarks.extract import quantize_int8
-    from ride_vo.errors import InputError
+def calibration_inputs(
+    fp32: Path, args: argparse.Namespace, frames: list[tuple[Path, np.ndarray]]
+) -> list[np.ndarray]:
+    """The calibration frames as the extractor of ``fp32`` feeds them to the network."""
     from ride_vo.features.ride import RideExtractor
 
-    paths = calibration_images(Path(args.int8), args.calibration_frames, args.calibration_count)
     size = args.calibration_size or None
     ex = RideExtractor(fp32, input_size=size, providers=["CPUExecutionProvider"])
-    calib = []
-    for p in paths:
-        img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
-        if img is None:
-            raise InputError(f"export --int8: {p}: cannot read the image")
-        calib.append(ex.preprocess(img)[0])
+    check_calibration_size(frames, args.calibration_size, ex.border, ex.name)
+    return [ex.preprocess(img)[0] for _, img in frames]
+
+
+def quantize_model(
+    fp32: Path,
+    args: argparse.Namespace,
+    out: Path | None,
+    frames: list[tuple[Path, np.ndarray]] | None = None,
+    inputs: list[np.ndarray] | None = None,
+) -> Path:
+    """Static int8 (QDQ) copy of the fp32 ONNX ``fp32``, calibrated on the user's frames
+    (``frames`` from ``read_calibration``, else read here; ``inputs`` their
+    ``calibration_inputs``, else computed here) as the extractor preprocesses them;
+    records the calibration in the sidecar."""
+    import json
+
+    from ride_vo.benchmarks.extract import quantize_int8
+
+    if frames is None:
+        frames = read_calibration(args)
+    paths = [p for p, _ in frames]
+    size = args.calibration_size or None
+    calib = inputs if inputs is not None else calibration_inputs(fp32, args, frames)
     out = out or int8_path(fp32)
     method = getattr(args, "calibration_method", "minmax")
     quantize_int8(fp32, out, calib, method=method)
-    frames = {
+    record = {
         "images": str(args.int8),
         "frames": args.calibration_frames,
         "files": [p.name for p in paths],
@@ -235,8 +380,8 @@ def quantize_model(fp32: Path, args: argparse.Namespace, out: Path | None) -> Pa
     }
     from ride_vo.ride.onnx_split import file_sha256
 
-    frames["source_sha256"] = file_sha256(fp32)  # the extractor refuses a stale int8 copy
-    _mark_int8(out.with_suffix(".json"), frames)
+    record["source_sha256"] = file_sha256(fp32)  # the extractor refuses a stale int8 copy
+    _mark_int8(out.with_suffix(".json"), record)
     # the fp32 graph's trunk/head split, if current: quantise its trunk too (the head, a
     # 1x1-output conv run at the kept keypoints, stays float)
     from ride_vo.features.ride import sparse_head_split
@@ -258,7 +403,7 @@ def quantize_model(fp32: Path, args: argparse.Namespace, out: Path | None) -> Pa
         tmeta["split_from"] = out.name
         tmeta["split_from_sha256"] = file_sha256(out)
         t.with_suffix(".json").write_text(json.dumps(tmeta, indent=2) + "\n")
-        _mark_int8(t.with_suffix(".json"), frames)
+        _mark_int8(t.with_suffix(".json"), record)
     return out
 
 

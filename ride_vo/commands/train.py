@@ -95,7 +95,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--schedule-start (0: one decay to --schedule-end)",
     )
     p.add_argument("--lambda-o", type=float, default=10.0, help="orientation loss weight")
-    p.add_argument("--rotation", type=float, default=22.5, help="max in-plane rotation, deg")
+    p.add_argument(
+        "--rotation", type=float, default=22.5, help="max in-plane rotation, deg (0-180)"
+    )
     p.add_argument(
         "--orientation-target",
         choices=["discrete", "continuous"],
@@ -171,9 +173,135 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+MAX_ROTATION_DEG = 180.0  # +-180 degrees already covers every in-plane rotation
+
+
+def check_arguments(args: argparse.Namespace) -> None:
+    """Every number of ``args`` in range, and the --data frame ranges 1-based: an
+    InputError naming the option, before anything is read or written."""
+    import math
+
+    from ride_vo.errors import InputError
+
+    for flag, value in (
+        ("--lr", args.lr),
+        ("--lr-min", args.lr_min),
+        ("--lambda-o", args.lambda_o),
+        ("--rotation", args.rotation),
+        ("--distill-weight", args.distill_weight),
+        ("--checkpoint-minutes", args.checkpoint_minutes),
+        ("--time-limit", args.time_limit),
+    ):
+        if not math.isfinite(value):
+            raise InputError(f"train: {flag} {value}: must be a finite number")
+    for flag, value, low in (
+        ("--batch", args.batch, 1),
+        ("--val-every", args.val_every, 0),  # 0: no validation
+        ("--checkpoint-every", args.checkpoint_every, 1),
+        ("--val-pairs", args.val_pairs, 0),
+        ("--iterations", args.iterations, 0),
+        ("--threads", args.threads, 0),
+        ("--seed", args.seed, 0),
+        ("--block", args.block, 1),
+        ("--log-every", args.log_every, 1),
+        ("--warmup", args.warmup, 0),
+        ("--schedule-start", args.schedule_start if args.schedule_start is not None else 0, 0),
+        ("--schedule-end", args.schedule_end, 0),  # 0: --iterations
+        ("--schedule-cycle", args.schedule_cycle, 0),  # 0: no warm restarts
+        ("--snapshot-every", args.snapshot_every, 0),  # 0: never
+        ("--max-side", args.max_side, 0),  # 0: no resize
+    ):
+        if value < low:
+            raise InputError(f"train: {flag} {value}: must be at least {low}")
+    for flag, value in (
+        ("--lambda-o", args.lambda_o),
+        ("--checkpoint-minutes", args.checkpoint_minutes),
+        ("--time-limit", args.time_limit),  # 0: no limit
+        ("--lr-min", args.lr_min),
+    ):
+        if value < 0:
+            raise InputError(f"train: {flag} {value:g}: must be 0 or more")
+    if args.lr <= 0:
+        raise InputError(f"train: --lr {args.lr:g}: must be positive")
+    if args.lr_min > args.lr:
+        raise InputError(
+            f"train: --lr-min {args.lr_min:g} is above --lr {args.lr:g} (the schedule's peak)"
+        )
+    if not 0 <= args.rotation <= MAX_ROTATION_DEG:
+        raise InputError(
+            f"train: --rotation {args.rotation:g}: must be between 0 and "
+            f"{MAX_ROTATION_DEG:g} degrees (the pairs rotate by up to +-ROTATION)"
+        )
+    if args.schedule_end and args.schedule_start is not None:
+        if args.schedule_end <= args.schedule_start:
+            raise InputError(
+                f"train: --schedule-end {args.schedule_end} is not after --schedule-start "
+                f"{args.schedule_start}"
+            )
+    from ride_vo.ride.train.data import parse_source
+
+    for spec in args.data:
+        src = parse_source(spec)
+        if 0 in (src.first, src.last):
+            raise InputError(
+                f"train: --data {spec}: frame ranges are 1-based (FIRST-LAST from 1; "
+                "PATH:-LAST from the first frame)"
+            )
+
+
+def check_device(text: str | None) -> None:
+    """``--device``: a torch device this torch can use (InputError; NotAvailableError,
+    exit 3, for CUDA where this torch or machine has none)."""
+    import torch
+
+    from ride_vo.errors import InputError, NotAvailableError
+
+    if text is None:
+        return
+    try:
+        dev = torch.device(text)
+    except (RuntimeError, TypeError, ValueError):
+        raise InputError(
+            f"train: --device {text!r}: not a device; use cpu, cuda or cuda:N"
+        ) from None
+    if dev.type == "cpu":
+        return
+    if dev.type != "cuda":
+        raise InputError(f"train: --device {text}: use cpu, cuda or cuda:N")
+    if not torch.cuda.is_available():
+        why = "this torch is built without CUDA" if torch.version.cuda is None else "no CUDA GPU"
+        raise NotAvailableError(
+            f"train: --device {text}: CUDA is not available ({why}); use --device cpu"
+        )
+    n = torch.cuda.device_count()
+    if dev.index is not None and dev.index >= n:
+        raise InputError(f"train: --device {text}: this machine has CUDA devices 0-{n - 1} only")
+
+
+def read_state(path: Path, flag: str) -> dict:
+    """The checkpoint at ``path`` (for option ``flag``), its network configuration
+    checked: InputError naming both when the file is not a ride-vo checkpoint."""
+    from ride_vo.errors import InputError
+    from ride_vo.ride.export import read_checkpoint
+    from ride_vo.ride.network import get_config
+
+    try:
+        ck = read_checkpoint(path)
+    except InputError as exc:
+        raise InputError(f"train: {flag}: {exc}") from None
+    try:
+        get_config(ck["config"])
+    except ValueError as exc:
+        raise InputError(
+            f"train: {flag}: checkpoint {path}: bad network configuration ({exc})"
+        ) from None
+    return ck
+
+
 def main(args: argparse.Namespace) -> int:
     from ride_vo.errors import InputError
 
+    check_arguments(args)
     try:
         import torch
 
@@ -186,16 +314,7 @@ def main(args: argparse.Namespace) -> int:
         cfg = get_config(args.config)
     except ValueError as exc:
         raise InputError(f"train: --config: {exc}") from None
-    for flag, value, low in (
-        ("--batch", args.batch, 1),
-        ("--val-every", args.val_every, 0),  # 0: no validation
-        ("--checkpoint-every", args.checkpoint_every, 1),
-        ("--val-pairs", args.val_pairs, 0),
-        ("--iterations", args.iterations, 0),
-        ("--threads", args.threads, 0),
-    ):
-        if value < low:
-            raise InputError(f"train: {flag} {value}: must be at least {low}")
+    check_device(args.device)
     if args.crop_size <= 2 * cfg.border + 2:
         raise InputError(f"train: --crop-size {args.crop_size} is not above 2 x {cfg.border} px")
     out = Path(args.out if args.out else f"model/training/{cfg.name}")
@@ -212,11 +331,10 @@ def main(args: argparse.Namespace) -> int:
     if not args.resume and (out / "last.pt").exists():
         raise InputError(f"train: {out / 'last.pt'} exists; pass --resume or another --out")
 
+    if args.init_from:
+        read_state(Path(args.init_from), "--init-from")
     if args.resume:  # the checkpoint's own layout wins over the (possibly changed) name
-        import torch
-
-        ck_cfg = torch.load(out / "last.pt", map_location="cpu", weights_only=False)["config"]
-        ck_cfg = get_config(ck_cfg)
+        ck_cfg = get_config(read_state(out / "last.pt", "--resume")["config"])
         if ck_cfg.name != cfg.name:
             raise InputError(
                 f"train: {out / 'last.pt'} holds {ck_cfg.name}, not --config {cfg.name}"

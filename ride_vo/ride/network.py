@@ -18,6 +18,7 @@ conv -> ReLU -> BN with bias, 64-64-128-128 channels, 128-d descriptors, border 
 
 from __future__ import annotations
 
+import numbers
 import warnings
 from dataclasses import asdict, dataclass
 
@@ -79,18 +80,56 @@ CONFIGS: dict[str, RideConfig] = {
 
 
 def get_config(name_or_config: str | RideConfig | dict) -> RideConfig:
+    """The configuration of a name in ``CONFIGS``, or of a ``RideConfig.to_dict()`` (as
+    stored in checkpoints); ValueError naming the problem for anything else."""
     if isinstance(name_or_config, RideConfig):
         return name_or_config
     if isinstance(name_or_config, dict):
-        d = dict(name_or_config)
-        d["fields"] = tuple(d["fields"])
-        return RideConfig(**d)
-    try:
+        return _config_from_dict(name_or_config)
+    if isinstance(name_or_config, str) and name_or_config in CONFIGS:
         return CONFIGS[name_or_config]
-    except KeyError:
+    raise ValueError(
+        f"unknown network configuration {name_or_config!r}; choose from {sorted(CONFIGS)}"
+    )
+
+
+def _config_from_dict(d: dict) -> RideConfig:
+    """``RideConfig(**d)`` after checking every key and value, so that a damaged or foreign
+    configuration is one clear ValueError, not a KeyError or an e2cnn error at build time."""
+    import dataclasses
+
+    name = d.get("name")
+    what = f"network configuration {name!r}" if isinstance(name, str) else "network configuration"
+    known = [f.name for f in dataclasses.fields(RideConfig)]
+    required = [f.name for f in dataclasses.fields(RideConfig)
+                if f.default is dataclasses.MISSING]  # fmt: skip
+    missing = [k for k in required if k not in d]
+    if missing:
+        raise ValueError(f"{what}: missing {', '.join(map(repr, missing))}")
+    unknown = sorted(str(k) for k in d if k not in known)
+    if unknown:
+        raise ValueError(f"{what}: unknown keys {', '.join(map(repr, unknown))}")
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"{what}: 'name' must be a non-empty string, not {name!r}")
+
+    def count(key: str, value) -> int:
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+            raise ValueError(f"{what}: {key!r} must be an integer >= 1, not {value!r}")
+        return int(value)
+
+    fields = d["fields"]
+    if not isinstance(fields, (list, tuple)) or len(fields) != 4:
         raise ValueError(
-            f"unknown network configuration {name_or_config!r}; choose from {sorted(CONFIGS)}"
-        ) from None
+            f"{what}: 'fields' must be 4 integers >= 1 (one per block), not {fields!r}"
+        )
+    out = {"name": name, "fields": tuple(count("fields", v) for v in fields)}
+    for key in ("head_fields", "desc_fields", "group_order", "kernel_size"):
+        if key in d:
+            out[key] = count(key, d[key])
+    out["equivariant"] = d.get("equivariant", True)
+    if not isinstance(out["equivariant"], bool):
+        raise ValueError(f"{what}: 'equivariant' must be true or false, not {out['equivariant']!r}")
+    return RideConfig(**out)
 
 
 class RideNet(nn.Module):

@@ -794,8 +794,12 @@ class Trainer:
                 row = {k: f"{x:.5f}" for k, x in v.items()}
                 row.update(iteration=it, elapsed_s=f"{self.elapsed:.1f}", best=int(is_best))
                 _csv_append(self.out / "val.csv", self._fields(VAL_FIELDS), row)
-                msg = " ".join(f"{k}={x:.4f}" for k, x in v.items())
-                (bar.write if bar else print)(f"val @{it}: {msg}{' (best)' if is_best else ''}")
+                if v:
+                    msg = " ".join(f"{k}={x:.4f}" for k, x in v.items())
+                    msg += " (best)" if is_best else ""
+                else:  # nothing held out (--holdout-every, too few frames) or --val-pairs 0
+                    msg = "no validation pairs (no held-out frames, or --val-pairs 0)"
+                (bar.write if bar else print)(f"val @{it}: {msg}")
                 if is_best:
                     self.save("best.pt")
                 self.save("last.pt")
