@@ -10,7 +10,9 @@ OUT/train.log, where OUT is model/training/CONFIG unless OUT=... is set. That fo
 run's whole resumable state (last.pt: weights, Adam, scaler, RNG, iteration, best score, data
 list), best.pt and the logs; commit it to keep the run (git add model/training/CONFIG).
 
-  bash tools/train.sh ride-t --resume                    # continue the committed run
+  bash tools/train.sh ride-t --resume                    # continue the committed run (ride-t's
+                                                         # is done at the paper's 100,000;
+                                                         # --iterations N extends it)
   bash tools/train.sh ride-t --init-from model/ride-t.pt # new run from the shipped weights
   THREADS=2 bash tools/train.sh ride-t --resume          # torch threads (default 1)
   FOREGROUND=1 bash tools/train.sh ...                   # run in the foreground
