@@ -184,3 +184,14 @@ def test_bench_run_checks_its_outputs_before_running(flag, tmp_path, capsys):
         ["bench", "run", str(root), "--frames", "0:3", "--features", "orb", flag, str(tmp_path)]
     )
     _one_line_error(capsys, rc, "cannot write there (is a folder)")
+
+
+@pytest.mark.parametrize("spec", ["-3:", "0:-1", "-5:-2"])
+def test_negative_frame_numbers_are_refused_not_clamped(spec):
+    from ride_vo.tracking.config import parse_frames
+
+    with pytest.raises(
+        InputError, match=r"0-based frame numbers \(not negative; this sequence has frames 0..9\)"
+    ):
+        parse_frames(spec, 10)
+    assert parse_frames("3:", 10) == range(3, 10)

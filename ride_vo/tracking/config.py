@@ -326,7 +326,12 @@ def parse_frames(spec: str | None, n: int) -> range:
         ) from None
     if step < 1:
         raise InputError(f"--frames {spec!r}: STEP must be a positive integer")
-    start, end = max(0, start), min(n, end)
+    if start < 0 or end < 0:
+        raise InputError(
+            f"--frames {spec!r}: START and END are 0-based frame numbers (not negative; "
+            f"this sequence has frames 0..{n - 1})"
+        )
+    end = min(n, end)
     if start >= end:
         raise InputError(f"--frames {spec!r}: empty range for a sequence of {n} frames")
     return range(start, end, step)
