@@ -209,3 +209,23 @@ def test_shipped_int8_trunk_runs_its_integer_kernels_without_saturating(scared_d
         assert err.max() < MAX_INT8_ERROR[name], err.max()
         assert np.mean(err > 0.01) < 1e-4, np.mean(err > 0.01)  # saturation: many, not few
         assert err.mean() < 5e-4, err.mean()  # quantisation of fp32 itself: ~1.4e-3
+
+
+def test_an_untrained_network_splits_too(tmp_path):
+    """A network saved before any training step: BatchNorm folding gives equal biases,
+    which the exporter stores once behind Identity nodes; the split follows them."""
+    pytest.importorskip("torch")
+    import torch
+
+    from ride_vo.cli import main as cli_main
+    from ride_vo.ride import export as ex
+    from ride_vo.ride.network import RideNet, get_config
+
+    torch.manual_seed(0)
+    ex.save_checkpoint(RideNet(get_config("ride-tiny")), tmp_path / "fresh.pt")
+    p = tmp_path / "fresh.onnx"
+    assert cli_main(["export", str(tmp_path / "fresh.pt"), "-o", str(p)]) == 0
+    assert sparse_head_split(p) == tmp_path / "fresh.trunk.onnx"
+    rng = np.random.default_rng(0)
+    img = cv2.GaussianBlur(rng.integers(0, 256, (96, 112), dtype=np.uint8), (0, 0), 2.0)
+    _assert_same(*(e(img) for e in _pair(p, max_keypoints=50)))

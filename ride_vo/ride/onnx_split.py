@@ -95,6 +95,17 @@ def _conv_params(graph, node) -> tuple:
     from onnx import numpy_helper
 
     inits = {t.name: t for t in graph.initializer}
+    # the exporter may store one constant for equal values and reach it through Identity
+    # nodes (an untrained network's BatchNorm-folded biases are all equal)
+    alias = {n.output[0]: n.input[0] for n in graph.node if n.op_type == "Identity"}
+
+    def constant(name: str):
+        seen = set()
+        while name not in inits and name in alias and name not in seen:
+            seen.add(name)
+            name = alias[name]
+        return inits.get(name)
+
     for a in node.attribute:
         if (
             a.name == "group"
@@ -103,15 +114,16 @@ def _conv_params(graph, node) -> tuple:
             and any(v != 1 for v in a.ints)
         ):
             raise ValueError(f"descriptor head conv {node.name}: {a.name} is not 1")
-    if node.input[1] not in inits:
+    weight = constant(node.input[1])
+    if weight is None:
         raise ValueError(f"descriptor head conv {node.name}: weight is not a constant")
-    w = numpy_helper.to_array(inits[node.input[1]])
-    b = (
-        numpy_helper.to_array(inits[node.input[2]])
-        if len(node.input) > 2 and node.input[2]
-        else None
-    )
-    return w, b
+    b = None
+    if len(node.input) > 2 and node.input[2]:
+        bias = constant(node.input[2])
+        if bias is None:
+            raise ValueError(f"descriptor head conv {node.name}: bias is not a constant")
+        b = numpy_helper.to_array(bias)
+    return numpy_helper.to_array(weight), b
 
 
 def sparse_head_graph(graph, trunk_name: str, head_out: str, k: int, opset_import):
