@@ -44,6 +44,24 @@ def num_disparities(fx: float, baseline_mm: float, min_depth_mm: float, cap: int
     return int(min(cap, max(16, 16 * int(np.ceil(d / 16.0)))))
 
 
+def size_problem(
+    size: tuple[int, int], fx: float, baseline_mm: float, cfg: StereoConfig
+) -> str | None:
+    """Why SGBM cannot run on a rectified pair of ``size`` (w, h) px, or None: the
+    (``cfg.scale``-resized) pair must be wider than the disparity search plus a block."""
+    w, h = int(size[0]), int(size[1])
+    ws, hs = int(round(w * cfg.scale)), int(round(h * cfg.scale))
+    n = num_disparities(fx * cfg.scale, baseline_mm, cfg.min_depth_mm, cfg.max_disparities)
+    if ws > n + cfg.block_size and hs > cfg.block_size:
+        return None
+    at = f" ({ws}x{hs} at sgbm_scale {cfg.scale})" if cfg.scale != 1 else ""
+    return (
+        f"{w}x{h} images{at} are too small for stereo depth: SGBM searches {n} disparities "
+        f"(depths down to min_depth_mm {cfg.min_depth_mm:g}) with {cfg.block_size} px blocks, "
+        f"so it needs more than {n + cfg.block_size} px of width"
+    )
+
+
 def _sgbm(n_disp: int, cfg: StereoConfig, disp12_max_diff: int = -1) -> cv2.StereoSGBM:
     b = cfg.block_size
     return cv2.StereoSGBM_create(

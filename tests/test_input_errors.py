@@ -195,3 +195,37 @@ def test_negative_frame_numbers_are_refused_not_clamped(spec):
     ):
         parse_frames(spec, 10)
     assert parse_frames("3:", 10) == range(3, 10)
+
+
+def test_images_too_small_for_stereo_depth_stop_with_the_reason(tmp_path, capsys):
+    from ride_vo.stereo_depth import StereoConfig, size_problem
+
+    assert size_problem((256, 200), 220.0, 4.0, StereoConfig()) is None
+    why = size_problem((40, 30), 220.0, 4.0, StereoConfig(min_depth_mm=20.0))
+    assert why.startswith("40x30 images are too small for stereo depth: SGBM searches 48")
+    assert "(20x15 at sgbm_scale 0.5)" in size_problem(
+        (40, 30), 220.0, 4.0, StereoConfig(scale=0.5)
+    )
+    root, _ = make_sequence(tmp_path / "seq", n_frames=3)
+    rc = main(["run", str(root), "--features", "orb", "--frames", "0:3", "--no-record", "-q",
+               "--set", "min_depth_mm=2", "-o", str(tmp_path / "out")])  # fmt: skip
+    _one_line_error(capsys, rc, "are too small for stereo depth", "needs more than")
+
+
+def test_run_outputs_never_go_into_the_input_folder(tmp_path, capsys):
+    root, _ = make_sequence(tmp_path / "seq", n_frames=3)
+    for out in (root, root / "left", root / "left" / "x"):
+        rc = main(["run", str(root), "--features", "orb", "--frames", "0:3", "--no-record",
+                   "-q", "-o", str(out)])  # fmt: skip
+        _one_line_error(capsys, rc, "that is the input sequence's own folder")
+    assert not (root / "trajectory.txt").exists()
+
+
+def test_a_run_without_recording_removes_an_earlier_recording(tmp_path):
+    root, _ = make_sequence(tmp_path / "seq", n_frames=4)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "run.rrd").write_bytes(b"an earlier run's recording")
+    assert main(["run", str(root), "--features", "orb", "--frames", "0:4", "--no-record",
+                 "-q", "-o", str(out)]) == 0  # fmt: skip
+    assert (out / "trajectory.txt").is_file() and not (out / "run.rrd").exists()

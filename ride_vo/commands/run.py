@@ -82,6 +82,20 @@ class NothingTracked(RideVOError):
     exit_code = 4
 
 
+def _not_inside_the_input(out: Path, seq_root: Path) -> None:
+    """The outputs never mix with the input data: -o is not the sequence folder itself nor
+    inside one of its data folders."""
+    o, root = out.resolve(), seq_root.resolve()
+    if not root.is_dir():
+        return
+    data = [root / d for d in ("left", "right", "depth", "data")]
+    if o == root or any(o == d or d in o.parents for d in data):
+        raise InputError(
+            f"-o {out}: that is the input sequence's own folder ({seq_root}); write the "
+            "outputs elsewhere (default: runs/<sequence>)"
+        )
+
+
 def output_dir(path: Path) -> Path:
     """Create the output folder; a path that is a file (or lies under one) is an InputError."""
     if path.exists() and not path.is_dir():
@@ -215,7 +229,15 @@ def main(args: argparse.Namespace) -> int:
     if getattr(args, "precision", None):
         cfg.precision = args.precision
     frames = parse_frames(args.frames, len(seq))
-    out = output_dir(Path(args.out) if args.out else Path("runs") / seq.name)
+    out = Path(args.out) if args.out else Path("runs") / seq.name
+    _not_inside_the_input(out, Path(getattr(seq, "path", path)))
+    out = output_dir(out)
+    stale = out / outputs.RECORDING
+    if not cfg.record and stale.is_file():  # it would sit beside outputs it does not show
+        stale.unlink()
+        logging.getLogger("ride_vo").info(
+            "removed %s of an earlier run (this run records none)", stale
+        )
     res = track(seq, cfg, out, frames=frames, progress=not args.quiet)
     failed = nothing_tracked(res.summary)
     if failed:  # the summary says so too, then a one-line error and exit code 4

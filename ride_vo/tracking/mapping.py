@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from ride_vo import geometry as geo
+from ride_vo.errors import InputError
 from ride_vo.features.base import Features
 from ride_vo.graph import ObservationArrays
 from ride_vo.tracking.config import TrackerConfig
@@ -102,7 +103,12 @@ class Map:
         is decoded and rectified here, on demand (their times go to ``times["read"]`` and
         ``times["rectify"]``); one that does not decode gives no depth, as a monocular
         frame, with the reason in ``inp.right_error``."""
-        from ride_vo.stereo_depth import keypoint_depth_sgbm, keypoint_depth_sparse, sample_map
+        from ride_vo.stereo_depth import (
+            keypoint_depth_sgbm,
+            keypoint_depth_sparse,
+            sample_map,
+            size_problem,
+        )
 
         src = self.cfg.depth
         pts = f.keypoints
@@ -112,6 +118,9 @@ class Map:
             return sample_map(d, pts), float(np.isfinite(d).mean())
         if src == "dataset":
             return np.full(len(f), np.nan), 0.0
+        if src != "sparse" and (why := size_problem(
+                self.rect.size, self.K[0, 0], self.baseline, self.stereo_cfg)):  # fmt: skip
+            raise InputError(why)  # every keyframe would fail: stop with the reason
         t0 = time.perf_counter()
         inp.raw_right()
         t1 = time.perf_counter()
