@@ -229,3 +229,30 @@ def test_a_run_without_recording_removes_an_earlier_recording(tmp_path):
     assert main(["run", str(root), "--features", "orb", "--frames", "0:4", "--no-record",
                  "-q", "-o", str(out)]) == 0  # fmt: skip
     assert (out / "trajectory.txt").is_file() and not (out / "run.rrd").exists()
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"border": "x"}, "'border' must be an integer >= 0, not 'x'"),
+        ({"border": -5}, "'border' must be an integer >= 0"),
+        ({"group_order": 0}, "'group_order' must be an integer >= 1"),
+        ({"group_order": 3}, "'descriptor_dim' must be a positive multiple of group_order 3"),
+        ({"outputs": ["a", "b"]}, "'outputs' must be a list of names that includes 'score'"),
+        ({"input": "x"}, "'input' must be an object"),
+        ({"input": {"scale": "a"}}, "input 'scale' must be a finite number, not 'a'"),
+        ({"input": {"std": 0}}, "input 'std' must be positive"),
+    ],
+)
+def test_a_damaged_model_sidecar_is_named_with_its_bad_value(change, message, tmp_path):
+    import json
+    import re
+
+    from ride_vo.features import packaged_model_dir
+    from ride_vo.features.ride import read_sidecar
+
+    meta = json.loads((packaged_model_dir() / "ride-t.json").read_text())
+    assert read_sidecar(packaged_model_dir() / "ride-t.onnx")["name"]
+    (tmp_path / "ride-t.json").write_text(json.dumps({**meta, **change}))
+    with pytest.raises(InputError, match=re.escape(message) + r".*re-run ride-vo export"):
+        read_sidecar(tmp_path / "ride-t.onnx")

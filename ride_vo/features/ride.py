@@ -59,10 +59,49 @@ def read_sidecar(model_path: str | Path) -> dict:
         meta = json.loads(side.read_text())
     except json.JSONDecodeError as exc:
         raise InputError(f"model sidecar {side}: not JSON ({exc})") from None
+    if not isinstance(meta, dict):
+        raise InputError(f"model sidecar {side}: not a JSON object (re-run ride-vo export)")
     for key in ("border", "group_order", "descriptor_dim", "outputs", "input"):
         if key not in meta:
             raise InputError(f"model sidecar {side}: missing key {key!r}")
+    problem = _sidecar_problem(meta)
+    if problem:
+        raise InputError(f"model sidecar {side}: {problem} (re-run ride-vo export)")
     return meta
+
+
+def _sidecar_problem(meta: dict) -> str | None:
+    """What is wrong with a sidecar's values that the extractor relies on, or None."""
+
+    def whole(v: object, least: int) -> bool:
+        return isinstance(v, int) and not isinstance(v, bool) and v >= least
+
+    def number(v: object) -> bool:
+        return isinstance(v, int | float) and not isinstance(v, bool) and np.isfinite(v)
+
+    if not whole(meta["border"], 0):
+        return f"'border' must be an integer >= 0, not {meta['border']!r}"
+    g, d = meta["group_order"], meta["descriptor_dim"]
+    if not whole(g, 1):
+        return f"'group_order' must be an integer >= 1, not {g!r}"
+    if not whole(d, 1) or d % g:
+        return f"'descriptor_dim' must be a positive multiple of group_order {g}, not {d!r}"
+    outs = meta["outputs"]
+    if (
+        not isinstance(outs, list)
+        or not all(isinstance(o, str) for o in outs)
+        or "score" not in outs
+    ):
+        return f"'outputs' must be a list of names that includes 'score', not {outs!r}"
+    inp = meta["input"]
+    if not isinstance(inp, dict):
+        return f"'input' must be an object (scale, mean, std), not {inp!r}"
+    for key in ("scale", "mean", "std"):
+        if key in inp and not number(inp[key]):
+            return f"input {key!r} must be a finite number, not {inp[key]!r}"
+    if "std" in inp and inp["std"] <= 0:
+        return f"input 'std' must be positive, not {inp['std']!r}"
+    return None
 
 
 def net_input_size(
