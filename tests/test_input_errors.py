@@ -256,3 +256,16 @@ def test_a_damaged_model_sidecar_is_named_with_its_bad_value(change, message, tm
     (tmp_path / "ride-t.json").write_text(json.dumps({**meta, **change}))
     with pytest.raises(InputError, match=re.escape(message) + r".*re-run ride-vo export"):
         read_sidecar(tmp_path / "ride-t.onnx")
+
+
+def test_an_empty_features_name_and_sub_pixel_guided_cells_are_refused(tmp_path, capsys):
+    with pytest.raises(
+        InputError, match=r"guided_cell_px 1e-300 must be 0 \(off\) or at least 1 px"
+    ):
+        TrackerConfig.from_dict({"guided_cell_px": 1e-300})
+    assert TrackerConfig.from_dict({"guided_cell_px": 32}).guided_cell_px == 32.0
+    root, _ = make_sequence(tmp_path / "seq", n_frames=3)
+    rc = main(
+        ["run", str(root), "--features", "", "--frames", "0:3", "-q", "-o", str(tmp_path / "o")]
+    )
+    _one_line_error(capsys, rc, "--features '': name an extractor")

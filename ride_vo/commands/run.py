@@ -220,6 +220,8 @@ def main(args: argparse.Namespace) -> int:
     )
     if getattr(args, "set", None):
         cfg = TrackerConfig.from_dict(parse_settings(args.set), base=cfg)
+    if args.features is not None and not args.features.strip():
+        raise InputError("--features '': name an extractor, or leave --features out for auto")
     if args.features:
         cfg.features = args.features
     if args.no_record:

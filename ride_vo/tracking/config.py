@@ -196,6 +196,8 @@ def setting_problems(cfg: TrackerConfig) -> list[tuple[str, str]]:
             out.append((f.name, f"{v!r} must be a finite number"))
         if isinstance(v, int) and not isinstance(v, bool) and abs(v) > INT_MAX:
             out.append((f.name, f"{v!r} is too large (at most {INT_MAX})"))
+    if 0 < cfg.guided_cell_px < 1:  # cells below a pixel: every keypoint its own cell
+        out.append(("guided_cell_px", f"{cfg.guided_cell_px!r} must be 0 (off) or at least 1 px"))
     if not MIN_SGBM_SCALE <= cfg.sgbm_scale <= 1:
         out.append(("sgbm_scale", f"{cfg.sgbm_scale!r} must be in [{MIN_SGBM_SCALE}, 1]"))
     if not 0 < cfg.ransac_confidence < 1:
