@@ -565,7 +565,7 @@ def run_benchmark(
         g = f" {row['gflops']:7.1f} GFLOP/s" if macs else ""
         log(f"{config:8} {row['size']:>8} {backend:24} {row['median_ms']:9.1f} ms{g}")
 
-    calib_n = max(1, args.calib_frames)
+    calib_n = args.calib_frames
     calib_ids = np.linspace(1, 100, calib_n).round().astype(int)
     mma_ids, angles = args.mma_frames, args.mma_angles
     mma_imgs = [resize(read_frame(frames, i), args.mma_size) for i in mma_ids]

@@ -150,7 +150,7 @@ def frames_range(frames: str) -> tuple[int, int]:
     return a, b
 
 
-def read_calibration(args: argparse.Namespace) -> list[tuple[Path, np.ndarray]]:
+def read_calibration_frames(args: argparse.Namespace) -> list[tuple[Path, np.ndarray]]:
     """The --int8 calibration frames (path, grayscale uint8), all read: every problem with
     them is an InputError before any model file is written."""
     import cv2
@@ -226,7 +226,7 @@ def main(args: argparse.Namespace) -> int:
             )
     # every --int8 argument and calibration frame before anything is written: a bad one
     # must not leave the fp32 model (by default the package's own) overwritten
-    frames = read_calibration(args) if args.int8 is not None else None
+    frames = read_calibration_frames(args) if args.int8 is not None else None
     if onnx_input:
         # the frames as the extractor of this model sees them (refuses too small ones)
         inputs = calibration_inputs(src, args, frames) if frames is not None else None
@@ -353,19 +353,17 @@ def quantize_model(
     fp32: Path,
     args: argparse.Namespace,
     out: Path | None,
-    frames: list[tuple[Path, np.ndarray]] | None = None,
+    frames: list[tuple[Path, np.ndarray]],
     inputs: list[np.ndarray] | None = None,
 ) -> Path:
     """Static int8 (QDQ) copy of the fp32 ONNX ``fp32``, calibrated on the user's frames
-    (``frames`` from ``read_calibration``, else read here; ``inputs`` their
-    ``calibration_inputs``, else computed here) as the extractor preprocesses them;
-    records the calibration in the sidecar."""
+    (``frames`` from ``read_calibration_frames``; ``inputs`` their ``calibration_inputs``,
+    else computed here) as the extractor preprocesses them; records the calibration in
+    the sidecar."""
     import json
 
     from ride_vo.benchmarks.extract import quantize_int8
 
-    if frames is None:
-        frames = read_calibration(args)
     paths = [p for p, _ in frames]
     size = args.calibration_size or None
     calib = inputs if inputs is not None else calibration_inputs(fp32, args, frames)

@@ -62,11 +62,16 @@ class GroundTruth:
         return np.rint(self.timestamps / self.frame_step_s).astype(int) + self.frame_offset
 
 
-def read_ground_truth(path: str | Path, unit_mm: bool | None = None) -> GroundTruth:
-    """Read a TUM ground-truth file; ``unit_mm=None`` infers the unit (module docstring)."""
+def read_ground_truth(
+    path: str | Path, unit_mm: bool | None = None, role: str | None = None
+) -> GroundTruth:
+    """Read a TUM ground-truth file; ``unit_mm=None`` infers the unit (module docstring).
+    ``role`` (e.g. ``"estimate"`` for a trajectory read the same way) starts every error
+    message, the rows' included; without it they say "ground truth"."""
+    what = role or "ground truth"
     path = Path(path)
     if not path.is_file():
-        raise InputError(f"ground truth {path}: file not found")
+        raise InputError(f"{what} {path}: file not found")
     header = "\n".join(
         line
         for line in path.read_text(errors="replace").splitlines()
@@ -78,9 +83,14 @@ def read_ground_truth(path: str | Path, unit_mm: bool | None = None) -> GroundTr
             unit_mm = m.group(1).lower().startswith("mm") or m.group(1).lower().startswith("milli")
         else:
             unit_mm = path.stem.lower().endswith("_mm")
-    stamps, poses = read_tum(path, unit_mm=unit_mm)
+    try:
+        stamps, poses = read_tum(path, unit_mm=unit_mm)
+    except InputError as e:  # read_tum's messages start with the path
+        if role is None:
+            raise
+        raise InputError(f"{what} {e}") from None
     if len(stamps) == 0:
-        raise InputError(f"ground truth {path}: no poses in file")
+        raise InputError(f"{what} {path}: no poses in file")
     gt = GroundTruth(path, stamps, poses, bool(unit_mm))
     m = _rule.search(header)
     if m:
@@ -92,7 +102,7 @@ def read_ground_truth(path: str | Path, unit_mm: bool | None = None) -> GroundTr
         if m:
             gt.frame_offset, gt.frame_step_s = 0, float(m.group(1))
     if gt.frame_step_s is not None and gt.frame_step_s <= 0:
-        raise InputError(f"ground truth {path}: header's frame interval is not positive")
+        raise InputError(f"{what} {path}: header's frame interval is not positive")
     return gt
 
 

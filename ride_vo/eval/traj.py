@@ -32,16 +32,18 @@ def load_trajectory(
 
     ``role`` (e.g. ``"estimate"``, ``"ground truth"``) starts the error messages, which
     then name the file for what it is."""
+    from ride_vo.datasets.ground_truth import read_ground_truth
+
     path = Path(path)
     if path.is_file():
-        gt = _read_tum(path, unit_mm, role)
+        gt = read_ground_truth(path, unit_mm, role)
         return Trajectory(gt.timestamps, gt.T_wc, f"TUM file {path}")
     lead = f"{role} " if role else ""
     if path.is_dir():
         from ride_vo.outputs import TRAJECTORY
 
         if (path / TRAJECTORY).is_file():
-            gt = _read_tum(path / TRAJECTORY, unit_mm, role)
+            gt = read_ground_truth(path / TRAJECTORY, unit_mm, role)
             return Trajectory(gt.timestamps, gt.T_wc, f"run output {path / TRAJECTORY}")
         from ride_vo.datasets import open_sequence
 
@@ -52,21 +54,6 @@ def load_trajectory(
         stamps, poses = got
         return Trajectory(np.asarray(stamps), np.asarray(poses), f"ground truth of {path}")
     raise InputError(f"{lead}{path}: no such trajectory file or folder")
-
-
-def _read_tum(path: Path, unit_mm: bool | None, role: str | None):
-    """:func:`~ride_vo.datasets.ground_truth.read_ground_truth`, its messages (which call
-    every file "ground truth") starting with ``role`` instead."""
-    from ride_vo.datasets.ground_truth import read_ground_truth
-
-    try:
-        return read_ground_truth(path, unit_mm=unit_mm)
-    except InputError as e:
-        if not role:
-            raise
-        msg = str(e)
-        msg = msg[len("ground truth ") :] if msg.startswith("ground truth ") else msg
-        raise InputError(f"{role} {msg}") from None
 
 
 def check_association(max_diff_s: float, rpe_delta: int) -> None:

@@ -44,7 +44,7 @@ class Map:
         rect: Any,
         right_extractor: Callable[[], Callable[[np.ndarray], Features]],
     ) -> None:
-        from ride_vo.stereo_depth import StereoConfig
+        from ride_vo.stereo_depth import StereoConfig, size_problem
 
         self.cfg, self.K, self.baseline, self.rect = cfg, K, baseline_mm, rect
         self._right_extractor_factory = right_extractor
@@ -56,6 +56,9 @@ class Map:
             lr_check=cfg.sgbm_lr_check,
             scale=cfg.sgbm_scale,
         )
+        # why SGBM cannot run at this calibration's size (None: it can); raised at the
+        # first keyframe that needs it, since every one would fail
+        self._sgbm_problem = size_problem(rect.size, K[0, 0], baseline_mm, self.stereo_cfg)
         self.keyframes: list[Keyframe] = []
         self.landmarks = Landmarks()
         self.obs_by_kf: dict[int, Any] = {}  # keyframe id -> its graph.ObservationArrays
@@ -103,12 +106,7 @@ class Map:
         is decoded and rectified here, on demand (their times go to ``times["read"]`` and
         ``times["rectify"]``); one that does not decode gives no depth, as a monocular
         frame, with the reason in ``inp.right_error``."""
-        from ride_vo.stereo_depth import (
-            keypoint_depth_sgbm,
-            keypoint_depth_sparse,
-            sample_map,
-            size_problem,
-        )
+        from ride_vo.stereo_depth import keypoint_depth_sgbm, keypoint_depth_sparse, sample_map
 
         src = self.cfg.depth
         pts = f.keypoints
@@ -118,9 +116,8 @@ class Map:
             return sample_map(d, pts), float(np.isfinite(d).mean())
         if src == "dataset":
             return np.full(len(f), np.nan), 0.0
-        if src != "sparse" and (why := size_problem(
-                self.rect.size, self.K[0, 0], self.baseline, self.stereo_cfg)):  # fmt: skip
-            raise InputError(why)  # every keyframe would fail: stop with the reason
+        if src != "sparse" and self._sgbm_problem:
+            raise InputError(self._sgbm_problem)
         t0 = time.perf_counter()
         inp.raw_right()
         t1 = time.perf_counter()
