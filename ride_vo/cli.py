@@ -50,7 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="ride-vo",
         description="Visual odometry for endoscopic stereo video on RIDE keypoints.",
         epilog="exit codes: 0 done; 1 internal error (a bug: -v prints its traceback); "
-        "2 bad input; 3 not available; 4 run posed no frame; "
+        "2 bad input; 3 not available; 4 a run (or one of bench run's runs) posed no frame; "
         "130 interrupted (Ctrl-C); 143 terminated (SIGTERM); both stop like Ctrl-C and keep "
         "the outputs written so far",
     )

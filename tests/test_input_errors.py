@@ -3,6 +3,7 @@ exit, never a traceback (the last-resort handler's 'internal error' included).""
 
 from __future__ import annotations
 
+import json
 import logging
 
 import pytest
@@ -269,3 +270,14 @@ def test_an_empty_features_name_and_sub_pixel_guided_cells_are_refused(tmp_path,
         ["run", str(root), "--features", "", "--frames", "0:3", "-q", "-o", str(tmp_path / "o")]
     )
     _one_line_error(capsys, rc, "--features '': name an extractor")
+
+
+def test_bench_run_that_posed_no_frame_exits_4_after_writing_its_results(tmp_path, capsys):
+    root, _ = make_sequence(tmp_path / "seq", n_frames=3, black=(0, 1, 2))
+    out = tmp_path / "b.json"
+    rc = main(["bench", "run", str(root), "--frames", "0:3", "--features", "orb", "-o", str(out)])
+    assert rc == 4
+    err = capsys.readouterr().err
+    assert "1 of 1 runs posed no frame (orb @ native)" in err and "Traceback" not in err
+    rows = json.loads(out.read_text())["rows"]  # the measurement is kept
+    assert [r["posed"] for r in rows] == [0]
