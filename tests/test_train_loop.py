@@ -203,7 +203,8 @@ def test_cli_train_and_resume(tmp_path: Path):
     assert main(common + ["--iterations", "2"]) == 0
     assert main(common + ["--iterations", "2"]) == 2  # refuses to overwrite without --resume
     # counts out of range are one line before anything starts (batch 0 was a traceback)
-    for bad in (["--batch", "0"], ["--checkpoint-every", "0"], ["--iterations", "-1"]):
+    for bad in (["--batch", "0"], ["--checkpoint-every", "0"], ["--iterations", "-1"],
+                ["--batch", "1000000"], ["--threads", "100000"]):  # fmt: skip
         assert main([*common, "--iterations", "2", *bad, "--out", str(tmp_path / "x")]) == 2
         assert not (tmp_path / "x").exists()
     assert main(common + ["--iterations", "3", "--resume"]) == 0

@@ -174,12 +174,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 MAX_ROTATION_DEG = 180.0  # +-180 degrees already covers every in-plane rotation
+MAX_BATCH = 1024  # pairs per iteration (the paper: 2; a large GPU batch: tens)
+MAX_THREADS_PER_CORE = 8  # --threads, as the tracker's onnx_threads
 
 
 def check_arguments(args: argparse.Namespace) -> None:
     """Every number of ``args`` in range, and the --data frame ranges 1-based: an
     InputError naming the option, before anything is read or written."""
     import math
+    import os
 
     from ride_vo.errors import InputError
 
@@ -213,6 +216,13 @@ def check_arguments(args: argparse.Namespace) -> None:
     ):
         if value < low:
             raise InputError(f"train: {flag} {value}: must be at least {low}")
+    threads_max = MAX_THREADS_PER_CORE * (os.cpu_count() or 1)
+    for flag, value, high, why in (
+        ("--batch", args.batch, MAX_BATCH, "pairs per iteration"),
+        ("--threads", args.threads, threads_max, f"{MAX_THREADS_PER_CORE} per core"),
+    ):
+        if value > high:  # a typo's 10**6 pairs or threads would exhaust memory first
+            raise InputError(f"train: {flag} {value}: at most {high} ({why})")
     for flag, value in (
         ("--lambda-o", args.lambda_o),
         ("--checkpoint-minutes", args.checkpoint_minutes),
