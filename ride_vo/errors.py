@@ -25,6 +25,12 @@ class NotAvailableError(RideVOError):
     exit_code = 3
 
 
+class NothingTracked(RideVOError):
+    """A run went through its frames but posed none (its outputs are written)."""
+
+    exit_code = 4
+
+
 def read_text(path: str | Path, what: str = "file") -> str:
     """The UTF-8 text of ``path``; an InputError naming it when it is binary (an image, an
     archive, a file saved in another encoding) instead of a UnicodeDecodeError."""

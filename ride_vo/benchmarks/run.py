@@ -17,9 +17,7 @@ import argparse
 import json
 import os
 import platform
-import sys
 from pathlib import Path
-from typing import Any
 
 HELP = "end-to-end tracker frames per second per feature method and input size"
 
@@ -371,22 +369,13 @@ def main(args: argparse.Namespace) -> int:
     if args.markdown:
         Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
         Path(args.markdown).write_text(table + "\n")
-    return _nothing_posed(result["rows"])
+    empty = [r for r in result["rows"] if r["posed"] == 0]
+    if empty:  # a frame rate of a tracker that tracked nothing is not a result
+        from ride_vo.errors import NothingTracked
 
-
-EXIT_NOTHING_POSED = 4  # as `ride-vo run` when it posed no frame
-
-
-def _nothing_posed(rows: list[dict[str, Any]]) -> int:
-    """0, or (after a message naming them) 4 when a run posed no frame: its frame rate then
-    measures a tracker that failed, not one that tracked (the table and files are written)."""
-    empty = [r for r in rows if r["posed"] == 0]
-    if not empty:
-        return 0
-    which = sorted({f"{r['features']} @ {r['input_size'] or 'native'}" for r in empty})
-    print(
-        f"ride-vo bench run: error: {len(empty)} of {len(rows)} runs posed no frame "
-        f"({', '.join(which)}); `ride-vo run` on the same frames says why",
-        file=sys.stderr,
-    )
-    return EXIT_NOTHING_POSED
+        which = sorted({f"{r['features']} @ {r['input_size'] or 'native'}" for r in empty})
+        raise NothingTracked(
+            f"{len(empty)} of {len(result['rows'])} runs posed no frame ({', '.join(which)}); "
+            "`ride-vo run` on the same frames says why (the table and files are written)"
+        )
+    return 0

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ride_vo.errors import InputError, RideVOError
+from ride_vo.errors import InputError, NothingTracked
 
 HELP = "track a stereo sequence into a metric trajectory (trajectory, map, summary, run.rrd)"
 
@@ -74,12 +74,6 @@ MONO_REFUSED = (
     "`ride-vo train` (training images) and by the Python API "
     "ride_vo.datasets.open_sequence(path, focal_px=... or calibration=...)"
 )
-
-
-class NothingTracked(RideVOError):
-    """The run went through its frames but posed none (the summary is written)."""
-
-    exit_code = 4
 
 
 def _not_inside_the_input(out: Path, seq_root: Path) -> None:

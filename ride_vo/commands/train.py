@@ -175,7 +175,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 MAX_ROTATION_DEG = 180.0  # +-180 degrees already covers every in-plane rotation
 MAX_BATCH = 1024  # pairs per iteration (the paper: 2; a large GPU batch: tens)
-MAX_THREADS_PER_CORE = 8  # --threads, as the tracker's onnx_threads
 
 
 def check_arguments(args: argparse.Namespace) -> None:
@@ -185,6 +184,7 @@ def check_arguments(args: argparse.Namespace) -> None:
     import os
 
     from ride_vo.errors import InputError
+    from ride_vo.tracking.config import MAX_THREADS_PER_CORE
 
     for flag, value in (
         ("--lr", args.lr),

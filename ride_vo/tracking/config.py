@@ -168,7 +168,7 @@ POSITIVE = (
 )  # fmt: skip
 FRACTION = ("ratio", "kf_inlier_ratio")  # (0, 1]
 UNIT = ("dual_softmax_threshold", "check_min_support")  # [0, 1]
-MAX_THREADS_PER_CORE = 8  # onnx_threads
+MAX_THREADS_PER_CORE = 8  # onnx_threads, and train's --threads
 # below 1/8 an endoscope frame leaves too few pixels for SGBM's disparity range (at 0.001
 # OpenCV tried to allocate 2^64 bytes)
 MIN_SGBM_SCALE = 0.125
