@@ -243,20 +243,42 @@ def test_a_run_without_recording_removes_an_earlier_recording(tmp_path):
         ({"input": "x"}, "'input' must be an object"),
         ({"input": {"scale": "a"}}, "input 'scale' must be a finite number, not 'a'"),
         ({"input": {"std": 0}}, "input 'std' must be positive"),
+        ({"equivariant": "false"}, "'equivariant' must be true or false, not 'false'"),
+        ({"name": 3}, "'name' must be a non-empty string, not 3"),
+        ({"name": ""}, "'name' must be a non-empty string"),
     ],
 )
 def test_a_damaged_model_sidecar_is_named_with_its_bad_value(change, message, tmp_path):
+    _damaged_sidecar_is_refused("ride-t", change, message, tmp_path)
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"head_model": None}, "'head_model' must name the head's ONNX file beside the trunk"),
+        ({"head_model": ""}, "'head_model' must name the head's ONNX file"),
+        ({"head_model": "../x/ride-t.head.onnx"}, "'head_model' must name the head's ONNX file"),
+        ({"head_kernel": 4}, "'head_kernel' must be an odd integer >= 1, not 4"),
+        ({"head_kernel": "5"}, "'head_kernel' must be an odd integer >= 1, not '5'"),
+    ],
+)
+def test_a_damaged_trunk_sidecar_is_named_with_its_bad_value(change, message, tmp_path):
+    """The trunk/head split's own keys: the head's file and the descriptor window."""
+    _damaged_sidecar_is_refused("ride-t.trunk", change, message, tmp_path)
+
+
+def _damaged_sidecar_is_refused(stem: str, change: dict, message: str, tmp_path) -> None:
     import json
     import re
 
     from ride_vo.features import packaged_model_dir
     from ride_vo.features.ride import read_sidecar
 
-    meta = json.loads((packaged_model_dir() / "ride-t.json").read_text())
-    assert read_sidecar(packaged_model_dir() / "ride-t.onnx")["name"]
-    (tmp_path / "ride-t.json").write_text(json.dumps({**meta, **change}))
+    meta = json.loads((packaged_model_dir() / f"{stem}.json").read_text())
+    assert read_sidecar(packaged_model_dir() / f"{stem}.onnx")["name"]
+    (tmp_path / f"{stem}.json").write_text(json.dumps({**meta, **change}))
     with pytest.raises(InputError, match=re.escape(message) + r".*re-run ride-vo export"):
-        read_sidecar(tmp_path / "ride-t.onnx")
+        read_sidecar(tmp_path / f"{stem}.onnx")
 
 
 def test_an_empty_features_name_and_sub_pixel_guided_cells_are_refused(tmp_path, capsys):

@@ -101,6 +101,18 @@ def _sidecar_problem(meta: dict) -> str | None:
             return f"input {key!r} must be a finite number, not {inp[key]!r}"
     if "std" in inp and inp["std"] <= 0:
         return f"input 'std' must be positive, not {inp['std']!r}"
+    # the optional keys the extractor reads
+    if "equivariant" in meta and not isinstance(meta["equivariant"], bool):
+        return f"'equivariant' must be true or false, not {meta['equivariant']!r}"
+    if "name" in meta and not (isinstance(meta["name"], str) and meta["name"]):
+        return f"'name' must be a non-empty string, not {meta['name']!r}"
+    if "trunk" in outs:
+        head = meta.get("head_model")
+        if not isinstance(head, str) or not head or Path(head).name != head:
+            return f"'head_model' must name the head's ONNX file beside the trunk, not {head!r}"
+        k = meta.get("head_kernel", 5)
+        if not whole(k, 1) or k % 2 == 0:
+            return f"'head_kernel' must be an odd integer >= 1, not {k!r}"
     return None
 
 
