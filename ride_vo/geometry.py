@@ -153,8 +153,22 @@ class RelativePose:
         return int(self.inliers.sum())
 
 
+# USAC's local optimisations by name: MAGSAC++'s sigma consensus, LO-RANSAC's inner
+# least-squares loop, graph-cut RANSAC's
+LO_METHODS = {
+    "sigma": cv2.LOCAL_OPTIM_SIGMA,
+    "inner": cv2.LOCAL_OPTIM_INNER_LO,
+    "gc": cv2.LOCAL_OPTIM_GC,
+}
+
+
 def _usac_params(
-    threshold_px: float, confidence: float, max_iters: int, seed: int = 0, lo_iterations: int = 10
+    threshold_px: float,
+    confidence: float,
+    max_iters: int,
+    seed: int = 0,
+    lo_iterations: int = 10,
+    lo_method: str = "sigma",
 ) -> cv2.UsacParams:
     p = cv2.UsacParams()
     p.threshold = float(threshold_px)
@@ -163,7 +177,9 @@ def _usac_params(
     p.sampler = cv2.SAMPLING_UNIFORM
     p.score = cv2.SCORE_METHOD_MAGSAC
     # sigma-consensus local optimisation of each new best model; 0: none
-    p.loMethod = cv2.LOCAL_OPTIM_SIGMA if lo_iterations > 0 else cv2.LOCAL_OPTIM_NULL
+    if lo_method not in LO_METHODS:
+        raise ValueError(f"lo_method {lo_method!r}: choose from {', '.join(LO_METHODS)}")
+    p.loMethod = LO_METHODS[lo_method] if lo_iterations > 0 else cv2.LOCAL_OPTIM_NULL
     p.loIterations = max(int(lo_iterations), 1)
     p.loSampleSize = 14
     p.final_polisher = cv2.MAGSAC
@@ -259,11 +275,13 @@ def pnp_pose(
     refine: bool = True,
     seed: int = 0,
     lo_iterations: int = 10,
+    lo_method: str = "sigma",
 ) -> PnPResult:
     """Camera pose from 3D points (N,3, mm, reference frame) and their pixels (N,2).
 
-    ``cv2.solvePnPRansac`` with USAC (MAGSAC scoring; ``lo_iterations`` of sigma-consensus
-    local optimisation per new best model, 0 for none), then a Levenberg-Marquardt
+    ``cv2.solvePnPRansac`` with USAC (MAGSAC scoring; ``lo_iterations`` of local
+    optimisation per new best model, 0 for none: ``lo_method`` ``sigma`` (MAGSAC++'s sigma
+    consensus), ``inner`` (LO-RANSAC's inner least squares) or ``gc`` (graph cut)), then a Levenberg-Marquardt
     refinement on the inliers. Returns ``T_cr`` (reference -> camera). ``seed`` is
     USAC's random state: the result is deterministic for a given seed.
     """
@@ -274,7 +292,7 @@ def pnp_pose(
     if n < 6:
         return fail
     K = np.asarray(K, dtype=np.float64)
-    params = _usac_params(threshold_px, confidence, max_iters, seed, lo_iterations)
+    params = _usac_params(threshold_px, confidence, max_iters, seed, lo_iterations, lo_method)
     try:
         ok, _, rvec, tvec, inl = cv2.solvePnPRansac(X, p, K, None, params=params)
     except cv2.error:

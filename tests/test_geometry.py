@@ -119,6 +119,22 @@ def test_pnp_seed_is_deterministic_and_every_seed_recovers_the_pose():
         assert np.linalg.norm(res.T_cr[:3, 3] - T10[:3, 3]) < 0.1  # mm
 
 
+@pytest.mark.parametrize("method", sorted(g.LO_METHODS))
+def test_pnp_every_local_optimisation_recovers_the_pose(method: str):
+    X0, T10, _, p1, bad = _views()
+    res = g.pnp_pose(X0, p1, K, threshold_px=2.0, lo_iterations=3, lo_method=method)
+    assert res.ok
+    assert g.rotation_angle_deg(res.T_cr[:3, :3] @ T10[:3, :3].T) < 0.2
+    assert np.linalg.norm(res.T_cr[:3, 3] - T10[:3, 3]) < 0.1  # mm
+    assert res.inliers[bad].mean() < 0.1 and res.inliers[~bad].mean() > 0.9
+
+
+def test_pnp_rejects_an_unknown_local_optimisation():
+    X0, _, _, p1, _ = _views()
+    with pytest.raises(ValueError, match="choose from"):
+        g.pnp_pose(X0, p1, K, lo_method="newton")
+
+
 def test_reprojection_and_parallax():
     X0, T10, p0, p1, _ = _views(noise=0.0, outliers=0.0)
     assert g.reprojection_errors(K, T10, X0, p1).max() < 1e-6

@@ -160,6 +160,7 @@ def test_config_presets_files_and_frame_ranges(tmp_path):
         ({"sgbm_block_size": 4}, "sgbm_block_size 4 must be odd"),
         ({"sgbm_scale": 0}, "sgbm_scale 0.0 must be in [0.125, 1]"),
         ({"sgbm_scale": 2}, "sgbm_scale 2.0 must be in [0.125, 1]"),
+        ({"pnp_lo_method": "newton"}, "pnp_lo_method 'newton': choose from sigma, inner, gc"),
     ]:
         with pytest.raises(InputError, match=re.escape(why)):
             TrackerConfig.from_dict(bad)

@@ -54,6 +54,9 @@ class TrackerConfig:
     # USAC's sigma-consensus local optimisation in PnP, iterations per new best model (0:
     # none; the pose is refined by Levenberg-Marquardt on the inliers either way)
     pnp_lo_iterations: int = 10
+    # which local optimisation: sigma (MAGSAC++'s sigma consensus) | inner (LO-RANSAC's inner
+    # least squares) | gc (graph cut)
+    pnp_lo_method: str = "sigma"
     # a PnP that fails within pnp_max_iters is tried once more with this many iterations
     # (0: no retry). SCARED d9 frame 98 against the keyframe at frame 92 (a third of the frame
     # rate, ride-t at full size) has 60 PnP inliers of 572: 1,000 iterations missed them for
@@ -152,6 +155,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "matcher": ("auto", "mnn", "ratio", "dual_softmax"),
     "depth": ("auto", "dataset", "sgbm", "sparse"),
     "sgbm_lr_check": ("internal", "mirror"),
+    "pnp_lo_method": ("sigma", "inner", "gc"),
 }
 AT_LEAST_1 = (
     "ransac_max_iters", "pnp_max_iters", "kf_max_frames", "min_inliers",

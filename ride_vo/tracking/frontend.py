@@ -154,6 +154,7 @@ class FrontEnd:
                 iters,
                 seed=cfg.ransac_seed,
                 lo_iterations=cfg.pnp_lo_iterations,
+                lo_method=cfg.pnp_lo_method,
             )
             if pnp.ok and pnp.n_inliers >= cfg.min_inliers:
                 break
