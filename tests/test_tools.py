@@ -238,6 +238,28 @@ def test_profile_pose_times_every_pose_call_and_restores_the_estimators(tmp_path
     assert _load("profile_pose").main([str(tmp_path / "nothing")]) == 2
 
 
+def test_profile_pose_replays_the_runs_pnp_problems_with_other_local_optimisations(
+    tmp_path, capsys
+):
+    from tracker_scene import make_sequence
+
+    root, _ = make_sequence(tmp_path / "seq", n_frames=4)
+    out = tmp_path / "pose.json"
+    argv = [str(root), "--frames", "0:4", "--features", "orb", "--json", str(out)]
+    assert _load("profile_pose").main([*argv, "--lo", "sigma:10", "inner:3", "sigma:0"]) == 0
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row["pnp_problems"] == 3
+    same, inner, none = row["lo_replay"]
+    assert [x["lo"] for x in row["lo_replay"]] == ["sigma:10", "inner:3", "sigma:0"]
+    # the tracker's own setting, replayed with its seed, lands on the run's poses exactly
+    assert same["rotation_diff_deg_max"] < 1e-4 and same["translation_diff_mm_mean"] < 1e-9
+    assert all(x["cpu_ms_median"] > 0 for x in (same, inner, none))
+    assert "3 PnP problems replayed" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as e:
+        _load("profile_pose").main([*argv, "--lo", "newton:3"])
+    assert e.value.code == 2
+
+
 def test_profile_gil_replays_every_stage_and_restores_the_functions(tmp_path, capsys):
     import gtsam
     from tracker_scene import make_sequence

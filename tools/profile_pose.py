@@ -8,6 +8,15 @@ Markdown table and writes JSON.
 
     python tools/profile_pose.py ../shared/data/scared_d9_640 --frames 100:140 \\
         --features orb sift ride-p ride-t --json runs/profile_pose.json
+
+``--lo METHOD:ITERATIONS ...`` also replays every PnP problem of the run (the tracker's
+own calls, captured) with each of those local optimisations (``geometry.pnp_pose``'s
+``lo_method`` and ``lo_iterations``, the tracker's ``pnp_lo_method`` and
+``pnp_lo_iterations``), three times each, and reports its CPU ms per call and how far its
+pose lies from the tracker's (rotation degrees, translation mm):
+
+    python tools/profile_pose.py ../shared/data/scared_d9_640 --features orb \\
+        --lo sigma:10 sigma:0 inner:10 inner:3 gc:10
 """
 
 from __future__ import annotations
@@ -23,7 +32,47 @@ from pathlib import Path
 import numpy as np
 
 
-def profile(sequence: str, features: str, frames: str) -> dict:
+def parse_lo(spec: str) -> tuple[str, int]:
+    """'inner:3' -> ('inner', 3)."""
+    from ride_vo.geometry import LO_METHODS
+
+    method, sep, iters = spec.partition(":")
+    if not sep or method not in LO_METHODS or not iters.isdigit():
+        raise argparse.ArgumentTypeError(
+            f"{spec!r}: expected METHOD:ITERATIONS, METHOD one of {', '.join(LO_METHODS)}"
+        )
+    return method, int(iters)
+
+
+def replay(problems: list[tuple], lo: list[tuple[str, int]], rounds: int = 3) -> list[dict]:
+    """Each captured ``pnp_pose`` call again with each (method, iterations): CPU ms per call
+    and the pose's distance to the captured call's own result."""
+    from ride_vo import geometry as geo
+
+    out = []
+    for method, iters in lo:
+        ms, rot, trans = [], [], []
+        for args, kwargs, ref in problems:
+            kw = {**kwargs, "lo_method": method, "lo_iterations": iters}
+            t = time.thread_time()
+            for _ in range(rounds):
+                res = geo.pnp_pose(*args, **kw)
+            ms.append((time.thread_time() - t) * 1e3 / rounds)
+            if res.ok and ref.ok:
+                D = geo.inv_se3(ref.T_cr) @ res.T_cr
+                rot.append(geo.rotation_angle_deg(D[:3, :3]))
+                trans.append(float(np.linalg.norm(D[:3, 3])))
+        out.append({
+            "lo": f"{method}:{iters}",
+            "cpu_ms_median": float(np.median(ms)) if ms else None,
+            "rotation_diff_deg_mean": float(np.mean(rot)) if rot else None,
+            "rotation_diff_deg_max": float(np.max(rot)) if rot else None,
+            "translation_diff_mm_mean": float(np.mean(trans)) if trans else None,
+        })  # fmt: skip
+    return out
+
+
+def profile(sequence: str, features: str, frames: str, lo: list | None = None) -> dict:
     import ride_vo.tracking.frontend as frontend
     from ride_vo.datasets import open_sequence
     from ride_vo.tracker import track
@@ -34,20 +83,32 @@ def profile(sequence: str, features: str, frames: str) -> dict:
     matches: list[int] = []
     real_e, real_p = geo.essential_pose, geo.pnp_pose
 
-    def timed(fn, times: list[float], sizes: list[int] | None = None):
+    problems: list[tuple] = []  # (args, kwargs, result) of every PnP call, for --lo
+
+    def timed(fn, times: list[float], sizes: list[int] | None = None, keep: list | None = None):
         def call(*a, **k):
             t = time.thread_time()
+            res = None
             try:
-                return fn(*a, **k)
+                res = fn(*a, **k)
+                return res
             finally:
                 times.append((time.thread_time() - t) * 1e3)
                 if sizes is not None:
                     sizes.append(len(a[0]))
+                if keep is not None and res is not None:
+                    keep.append(
+                        (
+                            tuple(np.array(x) if isinstance(x, np.ndarray) else x for x in a),
+                            dict(k),
+                            res,
+                        )
+                    )
 
         return call
 
     geo.essential_pose = timed(real_e, calls["essential"], matches)
-    geo.pnp_pose = timed(real_p, calls["pnp"])
+    geo.pnp_pose = timed(real_p, calls["pnp"], keep=problems if lo else None)
     try:
         seq = open_sequence(sequence)
         cfg = TrackerConfig(features=features, record=False, prefetch_frames=0)
@@ -61,6 +122,9 @@ def profile(sequence: str, features: str, frames: str) -> dict:
     for k, v in calls.items():
         row[f"{k}_cpu_ms_median"] = float(np.median(v)) if v else None
         row[f"{k}_cpu_ms_mean"] = float(np.mean(v)) if v else None
+    if lo:
+        row["pnp_problems"] = len(problems)
+        row["lo_replay"] = replay(problems, lo)
     return row
 
 
@@ -72,11 +136,19 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--features", nargs="+", default=["orb", "sift"], help="feature types")
     p.add_argument("--json", type=Path, default=None, help="JSON output")
+    p.add_argument(
+        "--lo",
+        nargs="+",
+        type=parse_lo,
+        default=None,
+        metavar="METHOD:ITERATIONS",
+        help="also replay the run's PnP problems with these local optimisations (sigma:10 ...)",
+    )
     args = p.parse_args(argv)
     if not Path(args.sequence).exists():
         print(f"profile_pose: {args.sequence}: no such sequence", file=sys.stderr)
         return 2
-    rows = [profile(args.sequence, f, args.frames) for f in args.features]
+    rows = [profile(args.sequence, f, args.frames, args.lo) for f in args.features]
     print(f"{args.sequence}, frames {args.frames}, sequential, CPU ms per call (thread time)\n")
     print(
         "| features | calls | matches (median) | essential matrix median / mean | PnP median / mean |"
@@ -86,6 +158,19 @@ def main(argv: list[str] | None = None) -> int:
         e = f"{r['essential_cpu_ms_median']:.1f} / {r['essential_cpu_ms_mean']:.1f}"
         q = f"{r['pnp_cpu_ms_median']:.1f} / {r['pnp_cpu_ms_mean']:.1f}"
         print(f"| {r['features']} | {r['calls']} | {r.get('matches_median', 0):.0f} | {e} | {q} |")
+    for r in rows:
+        if "lo_replay" not in r:
+            continue
+        print(f"\n{r['features']}: {r['pnp_problems']} PnP problems replayed, 3 times each\n")
+        print(
+            "| local optimisation | CPU ms per call (median) | rotation vs the run's, deg mean / max | translation, mm mean |"
+        )
+        print("|---|---:|---|---:|")
+        for x in r["lo_replay"]:
+            f = lambda v, d=3: "-" if v is None else f"{v:.{d}f}"  # noqa: E731
+            print(
+                f"| {x['lo']} | {f(x['cpu_ms_median'], 1)} | {f(x['rotation_diff_deg_mean'], 4)} / {f(x['rotation_diff_deg_max'])} | {f(x['translation_diff_mm_mean'], 4)} |"
+            )
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         meta = {"command": "python tools/profile_pose.py " + " ".join(argv or sys.argv[1:])}
