@@ -176,7 +176,7 @@ def _usac_params(
     p.maxIterations = int(max_iters)
     p.sampler = cv2.SAMPLING_UNIFORM
     p.score = cv2.SCORE_METHOD_MAGSAC
-    # sigma-consensus local optimisation of each new best model; 0: none
+    # local optimisation of each new best model (LO_METHODS); 0 iterations: none
     if lo_method not in LO_METHODS:
         raise ValueError(f"lo_method {lo_method!r}: choose from {', '.join(LO_METHODS)}")
     p.loMethod = LO_METHODS[lo_method] if lo_iterations > 0 else cv2.LOCAL_OPTIM_NULL
@@ -280,9 +280,8 @@ def pnp_pose(
     """Camera pose from 3D points (N,3, mm, reference frame) and their pixels (N,2).
 
     ``cv2.solvePnPRansac`` with USAC (MAGSAC scoring; ``lo_iterations`` of local
-    optimisation per new best model, 0 for none: ``lo_method`` ``sigma`` (MAGSAC++'s sigma
-    consensus), ``inner`` (LO-RANSAC's inner least squares) or ``gc`` (graph cut)), then a Levenberg-Marquardt
-    refinement on the inliers. Returns ``T_cr`` (reference -> camera). ``seed`` is
+    optimisation per new best model, 0 for none, of the kind ``lo_method`` names in
+    ``LO_METHODS``), then a Levenberg-Marquardt refinement on the inliers. Returns ``T_cr`` (reference -> camera). ``seed`` is
     USAC's random state: the result is deterministic for a given seed.
     """
     X = np.ascontiguousarray(np.asarray(X_ref, dtype=np.float64).reshape(-1, 3))

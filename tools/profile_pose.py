@@ -44,7 +44,10 @@ def parse_lo(spec: str) -> tuple[str, int]:
     return method, int(iters)
 
 
-def replay(problems: list[tuple], lo: list[tuple[str, int]], rounds: int = 3) -> list[dict]:
+REPLAY_ROUNDS = 3  # calls per problem and setting in --lo, timed together
+
+
+def replay(problems: list[tuple], lo: list[tuple[str, int]]) -> list[dict]:
     """Each captured ``pnp_pose`` call again with each (method, iterations): CPU ms per call
     and the pose's distance to the captured call's own result."""
     from ride_vo import geometry as geo
@@ -55,9 +58,9 @@ def replay(problems: list[tuple], lo: list[tuple[str, int]], rounds: int = 3) ->
         for args, kwargs, ref in problems:
             kw = {**kwargs, "lo_method": method, "lo_iterations": iters}
             t = time.thread_time()
-            for _ in range(rounds):
+            for _ in range(REPLAY_ROUNDS):
                 res = geo.pnp_pose(*args, **kw)
-            ms.append((time.thread_time() - t) * 1e3 / rounds)
+            ms.append((time.thread_time() - t) * 1e3 / REPLAY_ROUNDS)
             if res.ok and ref.ok:
                 D = geo.inv_se3(ref.T_cr) @ res.T_cr
                 rot.append(geo.rotation_angle_deg(D[:3, :3]))
@@ -85,30 +88,28 @@ def profile(sequence: str, features: str, frames: str, lo: list | None = None) -
 
     problems: list[tuple] = []  # (args, kwargs, result) of every PnP call, for --lo
 
-    def timed(fn, times: list[float], sizes: list[int] | None = None, keep: list | None = None):
+    def timed(fn, times: list[float], sizes: list[int] | None = None):
         def call(*a, **k):
             t = time.thread_time()
-            res = None
             try:
-                res = fn(*a, **k)
-                return res
+                return fn(*a, **k)
             finally:
                 times.append((time.thread_time() - t) * 1e3)
                 if sizes is not None:
                     sizes.append(len(a[0]))
-                if keep is not None and res is not None:
-                    keep.append(
-                        (
-                            tuple(np.array(x) if isinstance(x, np.ndarray) else x for x in a),
-                            dict(k),
-                            res,
-                        )
-                    )
+
+        return call
+
+    def captured(fn):  # the tracker hands PnP fresh arrays per call: no copies needed
+        def call(*a, **k):
+            res = fn(*a, **k)
+            problems.append((a, k, res))
+            return res
 
         return call
 
     geo.essential_pose = timed(real_e, calls["essential"], matches)
-    geo.pnp_pose = timed(real_p, calls["pnp"], keep=problems if lo else None)
+    geo.pnp_pose = timed(captured(real_p) if lo else real_p, calls["pnp"])
     try:
         seq = open_sequence(sequence)
         cfg = TrackerConfig(features=features, record=False, prefetch_frames=0)
@@ -161,13 +162,16 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         if "lo_replay" not in r:
             continue
-        print(f"\n{r['features']}: {r['pnp_problems']} PnP problems replayed, 3 times each\n")
+        print(
+            f"\n{r['features']}: {r['pnp_problems']} PnP problems replayed, "
+            f"{REPLAY_ROUNDS} times each\n"
+        )
         print(
             "| local optimisation | CPU ms per call (median) | rotation vs the run's, deg mean / max | translation, mm mean |"
         )
         print("|---|---:|---|---:|")
+        f = lambda v, d=3: "-" if v is None else f"{v:.{d}f}"  # noqa: E731
         for x in r["lo_replay"]:
-            f = lambda v, d=3: "-" if v is None else f"{v:.{d}f}"  # noqa: E731
             print(
                 f"| {x['lo']} | {f(x['cpu_ms_median'], 1)} | {f(x['rotation_diff_deg_mean'], 4)} / {f(x['rotation_diff_deg_max'])} | {f(x['translation_diff_mm_mean'], 4)} |"
             )

@@ -51,11 +51,10 @@ class TrackerConfig:
     ransac_max_iters: int = 1000
     pnp_threshold_px: float = 2.0
     pnp_max_iters: int = 1000
-    # USAC's sigma-consensus local optimisation in PnP, iterations per new best model (0:
-    # none; the pose is refined by Levenberg-Marquardt on the inliers either way)
+    # USAC's local optimisation in PnP, iterations per new best model (0: none; the pose is
+    # refined by Levenberg-Marquardt on the inliers either way), and its kind: sigma
+    # (MAGSAC++'s sigma consensus) | inner (LO-RANSAC's inner least squares) | gc (graph cut)
     pnp_lo_iterations: int = 10
-    # which local optimisation: sigma (MAGSAC++'s sigma consensus) | inner (LO-RANSAC's inner
-    # least squares) | gc (graph cut)
     pnp_lo_method: str = "sigma"
     # a PnP that fails within pnp_max_iters is tried once more with this many iterations
     # (0: no retry). SCARED d9 frame 98 against the keyframe at frame 92 (a third of the frame
@@ -155,7 +154,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "matcher": ("auto", "mnn", "ratio", "dual_softmax"),
     "depth": ("auto", "dataset", "sgbm", "sparse"),
     "sgbm_lr_check": ("internal", "mirror"),
-    "pnp_lo_method": ("sigma", "inner", "gc"),
+    "pnp_lo_method": ("sigma", "inner", "gc"),  # geometry.LO_METHODS (config needs no cv2)
 }
 AT_LEAST_1 = (
     "ransac_max_iters", "pnp_max_iters", "kf_max_frames", "min_inliers",
