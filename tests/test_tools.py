@@ -9,6 +9,7 @@ import json
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 TOOLS = Path(__file__).resolve().parents[1] / "tools"
@@ -200,6 +201,7 @@ def test_pool_merges_earlier_runs_and_refuses_duplicates(bench, tmp_path, capsys
         ("profile_pose", ["--help"]),
         ("profile_gil", ["--help"]),
         ("swap_detector", ["--help"]),
+        ("synth_matches", ["--help"]),
         ("eval_diag", ["--help"]),
         ("val_checkpoints", ["--help"]),
         ("figures", ["--help"]),
@@ -371,3 +373,70 @@ def test_swap_detector_crossed_rows_equal_own_rows_for_one_model(tmp_path, capsy
         mod.main(["just-a-path.onnx"])
     with pytest.raises(SystemExit, match="fewer than 2 images"):
         mod.main([f"a={model}", "--images", str(tmp_path)])
+
+
+def test_synth_matches_transfer_errors_known_answer():
+    """A point seen at depth z projects into the second view where the poses put it; a
+    keypoint 3 px off that is 3 px off."""
+    mod = _load("synth_matches")
+    K = np.array([[500.0, 0, 320], [0, 500.0, 256], [0, 0, 1]])
+    X_w = np.array([[10.0, -5.0, 60.0], [-8.0, 4.0, 75.0]])
+    T0 = np.eye(4)
+    T1 = np.eye(4)  # second camera 2 mm right, rotated 3 degrees about y
+    a = np.radians(3.0)
+    T1[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+    T1[:3, 3] = [2.0, 0, 0]
+
+    def project(T_wc, X):
+        Xc = (X - T_wc[:3, 3]) @ T_wc[:3, :3]  # R^T (X - t), row-wise
+        q = Xc @ K.T
+        return q[:, :2] / q[:, 2:3], Xc[:, 2]
+
+    p0, z0 = project(T0, X_w)
+    p1, _ = project(T1, X_w)
+    err = mod.transfer_errors(K, p0, z0, T0, T1, p1)
+    assert np.allclose(err, 0, atol=1e-9)
+    err = mod.transfer_errors(K, p0, z0, T0, T1, p1 + [[3.0, 0.0], [0.0, -3.0]])
+    assert np.allclose(err, 3.0, atol=1e-9)
+    img = np.arange(12.0).reshape(3, 4)
+    assert np.allclose(mod.bilinear(img, np.array([[1.5, 0.5], [9.0, 1.0]]))[:1], [3.5])
+    assert np.isnan(mod.bilinear(img, np.array([[9.0, 1.0]]))[0])
+
+
+def test_synth_matches_scores_sift_as_subpixel_on_the_exact_geometry(tmp_path, capsys):
+    """SIFT on a small rendered sequence: nearly every match lies within 3 px of the exact
+    transfer, well under a pixel at the median, with stereo depth within a few per cent;
+    a non-rigid kind and a bad size are one-line refusals."""
+    mod = _load("synth_matches")
+    out = tmp_path / "sm.json"
+    argv = ["--features", "sift", "--kinds", "gentle", "--frames", "5", "--size", "320x256",
+            "--steps", "1", "--json", str(out)]  # fmt: skip
+    assert mod.main(argv) == 0
+    res = json.loads(out.read_text())["results"]["sift"]
+    (seq,) = res["sequences"]
+    s1 = seq["step_1"]
+    assert s1["pairs"] == 2 and s1["matches_per_pair"] > 100  # pairs start at 0, 2 (4 + 1 > 4)
+    assert s1["within_3px_per_pair"] >= 0.9 * s1["matches_per_pair"]
+    assert s1["within_0.5px_per_pair"] <= s1["within_1px_per_pair"] <= s1["within_3px_per_pair"]
+    assert s1["median_error_within_3px"] < 0.6
+    d = seq["depth"]
+    assert d["share_with_depth"] > 0.5 and d["median_relative_error"] < 0.03
+    assert "| sift |" in capsys.readouterr().out
+    assert mod.main(["--kinds", "breathing"]) == 2
+    assert mod.main(["--size", "big"]) == 2
+    assert "synth_matches: --size" in capsys.readouterr().err
+
+
+def test_bench_tracker_names_render_seeds_apart_and_keeps_seed_0s_names(bench):
+    """Render seed 0 keeps the names earlier JSONs pool under; other seeds get their own
+    rows and folders, so a ratio table never pairs two different scenes."""
+    assert bench.synth_name("roll", 0) == ("synth roll", "")
+    assert bench.synth_name("roll", 3) == ("synth roll s3", "_s3")
+    rows = [
+        _row("synth roll", "sift", 0.2, 0.2),
+        _row("synth roll s3", "sift", 0.4, 0.4),
+        _row("synth roll", "ride-p", 0.1, 0.1),
+        _row("synth roll s3", "ride-p", 0.4, 0.4),
+    ]
+    r = bench.ratios_vs_sift(rows)["ride-p"]
+    assert r["sim3"] == [0.5, 1.0]

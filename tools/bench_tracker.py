@@ -4,7 +4,9 @@
 Sequences:
 - synthetic 640x512 stereo sequences rendered with ride_vo.synth (gentle, roll-heavy,
   breathing = gentle motion on deforming tissue), written as stereo folders (no depth:
-  the tracker uses stereo SGBM) with exact ground truth;
+  the tracker uses stereo SGBM) with exact ground truth; ``--synth-seeds`` renders each
+  kind with other seeds (another scene, texture and camera path each), independent
+  samples where RANSAC seeds only rerun the same frames;
 - the real SCARED d9 sequence (../shared/data/scared_d9_640), frames 1-100 against its
   pseudo-ground-truth (Sim(3) and SE(3) ATE).
 
@@ -16,6 +18,7 @@ Prints a Markdown table and writes every number to JSON.
         --scared-frames 0:100 0:100:2 0:50     # several SCARED samples: ratio table to SIFT
     python tools/bench_tracker.py --features ride-t --synth --model-dir <dir> \
         --set ransac_threshold_px=2 pixel_sigma=2    # other weights, other tracker settings
+    python tools/bench_tracker.py --features ride-p sift --synth-seeds 1 2 3 4 5 --scared ''
 
 Paths in the JSON are relative to the repository root (../shared/data/... for the data).
 Tables and their commands: docs/benchmarks/tracker.md.
@@ -70,6 +73,12 @@ def write_synth(kind: str, out: Path, frames: int, seed: int = 0) -> Path:
     (out / "times.txt").write_text("".join(f"{t:.6f}\n" for t in stamps))
     write_tum(done, np.array(stamps), np.array(poses), unit_mm=False)
     return out
+
+
+def synth_name(kind: str, seed: int) -> tuple[str, str]:
+    """(row name, folder suffix) of a synthetic sequence: render seed 0 keeps the plain
+    names ("synth roll"), so rows pool with earlier JSONs; others add " s<seed>"."""
+    return (f"synth {kind}", "") if seed == 0 else (f"synth {kind} s{seed}", f"_s{seed}")
 
 
 def run_one(
@@ -268,6 +277,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--synth", nargs="*", default=list(SYNTH), help="synthetic kinds (none: skip)")
     p.add_argument("--frames", type=int, default=60, help="frames per synthetic sequence")
     p.add_argument(
+        "--synth-seeds",
+        nargs="+",
+        type=int,
+        default=[0],
+        metavar="SEED",
+        help="render seeds of the synthetic sequences, one scene and path each (default 0); "
+        "RANSAC seeds (--set ransac_seed=N) rerun the same scenes, render seeds give others",
+    )
+    p.add_argument(
         "--scared",
         default=None,
         help="SCARED d9 folder ('' to skip; default ../shared/data/scared_d9_640 next to the "
@@ -333,17 +351,20 @@ def main(argv: list[str] | None = None) -> int:
     )
     work = Path(args.work)
     rows = []
-    for kind in args.synth:
+    for kind, seed in [(k, s) for s in args.synth_seeds for k in args.synth]:
         t0 = time.perf_counter()
-        seq = write_synth(kind, work / "seq" / f"synth_{kind}_{args.frames}", args.frames)
+        name, tag = synth_name(kind, seed)
+        seq = write_synth(
+            kind, work / "seq" / f"synth_{kind}_{args.frames}{tag}", args.frames, seed
+        )
         print(
-            f"[bench] {kind}: sequence ready in {time.perf_counter() - t0:.0f} s", file=sys.stderr
+            f"[bench] {name}: sequence ready in {time.perf_counter() - t0:.0f} s", file=sys.stderr
         )
         for feat in feats:
             r = run_one(
-                seq, feat, work / "runs" / f"{kind}_{feat}", None, None, args.preset, settings
+                seq, feat, work / "runs" / f"{kind}{tag}_{feat}", None, None, args.preset, settings
             )
-            r["sequence"] = f"synth {kind}"
+            r["sequence"] = name
             rows.append(r)
             print(table([r]).splitlines()[-1], file=sys.stderr)
     if args.scared and Path(args.scared).is_dir():
