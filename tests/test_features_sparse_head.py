@@ -57,9 +57,12 @@ def test_shipped_split_matches_dense_graph_on_a_real_frame(scared_d9, alignment,
     fa, fb = dense(img), sparse(img)
     assert len(fa.keypoints) > 500
     # the raw fields, which the split computes (one GEMM instead of the dense conv): equal
-    # to float rounding, relative to their magnitude
+    # to float32 rounding, relative to their magnitude. The two sum each field's window
+    # products in different orders; on this frame the largest difference is 0.8e-6 (ride-t
+    # 35,400) and 2.2e-6 (ride-p 69,000) of the largest field,
+    # against 64 float32 epsilons (7.6e-6) allowed; a wrong window or weight is O(1)
     ra, rb = dense._keypoints_and_raw(img)[4], sparse._keypoints_and_raw(img)[4]
-    assert np.abs(ra - rb).max() <= 1e-6 * np.abs(ra).max()
+    assert np.abs(ra - rb).max() <= 64 * np.finfo(np.float32).eps * np.abs(ra).max()
     # the continuous angle of a nearly flat histogram amplifies that rounding (about 4x on
     # this frame: 2.6e-6 in the raw fields, 1.1e-5 in the descriptors, 0.0015 degrees in
     # the orientation); argmax does not
