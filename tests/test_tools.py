@@ -440,3 +440,22 @@ def test_bench_tracker_names_render_seeds_apart_and_keeps_seed_0s_names(bench):
     ]
     r = bench.ratios_vs_sift(rows)["ride-p"]
     assert r["sim3"] == [0.5, 1.0]
+
+
+def test_synth_matches_scores_a_model_folder_as_the_shipped_weights_it_holds(tmp_path):
+    """NAME@DIR loads DIR/NAME.onnx (and its int8 and split files): the shipped folder under
+    that spelling gives the shipped weights' figures exactly; @DIR on a classical feature
+    and a missing folder are one-line refusals."""
+    from ride_vo.features import packaged_model_dir
+
+    mod = _load("synth_matches")
+    out = tmp_path / "sm.json"
+    spec = f"ride-p@{packaged_model_dir()}"
+    argv = ["--features", "ride-p", spec, "--kinds", "roll", "--frames", "4", "--size",
+            "320x256", "--steps", "1", "--json", str(out)]  # fmt: skip
+    assert mod.main(argv) == 0
+    res = json.loads(out.read_text())["results"]
+    assert res["ride-p"]["sequences"][0]["step_1"]["matches_per_pair"] > 20
+    assert res[spec]["sequences"] == res["ride-p"]["sequences"]
+    assert mod.main(["--features", f"sift@{tmp_path}"]) == 2
+    assert mod.main(["--features", f"ride-p@{tmp_path / 'none'}"]) == 2
