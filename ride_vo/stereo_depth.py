@@ -183,8 +183,16 @@ def keypoint_depth_sgbm(
     """
     disp = sgbm_disparity(left, right, fx, baseline_mm, cfg)
     coverage = float(np.isfinite(disp).mean())
+    return keypoint_depth_from_disparity(disp, pts, fx, baseline_mm), coverage
+
+
+def keypoint_depth_from_disparity(
+    disp: np.ndarray, pts: np.ndarray, fx: float, baseline_mm: float
+) -> np.ndarray:
+    """Z-depth (mm, NaN = unknown) at pixels ``pts`` (N,2) of a disparity map (px, NaN
+    holes), sampled as :func:`sample_map` does: one dense map, any number of point sets."""
     d = sample_map(disp, pts)
-    return disparity_to_depth(np.nan_to_num(d, nan=0.0), fx, baseline_mm), coverage
+    return disparity_to_depth(np.nan_to_num(d, nan=0.0), fx, baseline_mm)
 
 
 def keypoint_depth_sparse(

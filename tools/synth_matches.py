@@ -41,27 +41,25 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ride_vo import geometry as geo
+
 REPO = Path(__file__).resolve().parents[1]
 THRESHOLDS_PX = (0.5, 1.0, 2.0, 3.0)
 RIGID_KINDS = ("gentle", "roll")  # bench_tracker's kinds without tissue deformation
 
 
-def rectified_views(scene, frames: list, rect) -> list[dict]:
+def rectified_views(frames: list, rect) -> list[dict]:
     """Per rendered frame: rectified left/right images, the exact depth of the rectified
     left camera and its camera-to-world pose (mm)."""
-    R1 = np.eye(4)
-    R1[:3, :3] = np.asarray(rect.R1, np.float64)
-    out = []
-    for fr in frames:
-        out.append(
-            {
-                "left": rect.rectify_left(fr.left),
-                "right": rect.rectify_right(fr.right),
-                "depth": rect.rectify_depth(fr.depth_left),
-                "T_wc": np.asarray(fr.T_wc, np.float64) @ np.linalg.inv(R1),
-            }
-        )
-    return out
+    return [
+        {
+            "left": rect.rectify_left(fr.left),
+            "right": rect.rectify_right(fr.right),
+            "depth": rect.rectify_depth(fr.depth_left),
+            "T_wc": rect.pose_to_rectified(fr.T_wc),
+        }
+        for fr in frames
+    ]
 
 
 def bilinear(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -92,17 +90,14 @@ def transfer_errors(
     p1: np.ndarray,
 ) -> np.ndarray:
     """Pixel distance between p1 and where p0 (with z-depth z0, mm) projects into view 1."""
-    X0 = (np.linalg.inv(K) @ np.c_[p0, np.ones(len(p0))].T).T * z0[:, None]
-    T10 = np.linalg.inv(T_wc1) @ T_wc0
-    X1 = X0 @ T10[:3, :3].T + T10[:3, 3]
-    q = X1 @ K.T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        q = q[:, :2] / q[:, 2:3]
-    return np.linalg.norm(q - p1, axis=1)
+    X1 = geo.transform_points(geo.inv_se3(T_wc1) @ T_wc0, geo.backproject(K, p0, z0))
+    return np.linalg.norm(geo.project(K, X1)[0] - p1, axis=1)
 
 
-def score_sequence(views: list[dict], rect, extractor, match, stereo_cfg, steps, every) -> dict:
-    from ride_vo.stereo_depth import keypoint_depth_sgbm, sample_map
+def score_sequence(views: list[dict], rect, extractor, match, steps, every) -> dict:
+    """One feature type on one rendered sequence; ``views[i]["disparity"]`` (the tracker's
+    SGBM map) is set for the frames a pair starts at."""
+    from ride_vo.stereo_depth import keypoint_depth_from_disparity, sample_map
 
     K = np.asarray(rect.K, np.float64)
     feats = [extractor(cv2.cvtColor(v["left"], cv2.COLOR_BGR2GRAY)) for v in views]
@@ -138,8 +133,8 @@ def score_sequence(views: list[dict], rect, extractor, match, stereo_cfg, steps,
     rel, n_kp, n_valid = [], 0, 0
     for i in starts:
         f = feats[i]
-        z, _ = keypoint_depth_sgbm(
-            views[i]["left"], views[i]["right"], f.keypoints, K[0, 0], rect.baseline_mm, stereo_cfg
+        z = keypoint_depth_from_disparity(
+            views[i]["disparity"], f.keypoints, K[0, 0], rect.baseline_mm
         )
         zt = sample_map(views[i]["depth"], f.keypoints)
         ok = np.isfinite(z) & (z > 0) & np.isfinite(zt)
@@ -252,11 +247,12 @@ def main(argv: list[str] | None = None) -> int:
     from ride_vo.errors import InputError, NotAvailableError
     from ride_vo.features import LEARNED, load_extractor
     from ride_vo.matching import match as match_features
-    from ride_vo.stereo_depth import StereoConfig
+    from ride_vo.stereo_depth import sgbm_disparity
     from ride_vo.synth.render import Scene, SynthConfig
     from ride_vo.tracking import TrackerConfig
     from ride_vo.tracking.config import parse_settings
     from ride_vo.tracking.extraction import extractor_options, matcher_for, resolve_features
+    from ride_vo.tracking.mapping import stereo_config
 
     try:
         cfg = TrackerConfig.from_dict(parse_settings(args.set))
@@ -273,13 +269,7 @@ def main(argv: list[str] | None = None) -> int:
             extractors[spec] = (load_extractor(fname, **opts), method, mopts)
     except (InputError, NotAvailableError, ValueError) as e:
         return fail(str(e))
-    stereo_cfg = StereoConfig(
-        min_depth_mm=cfg.min_depth_mm,
-        max_depth_mm=cfg.max_depth_mm,
-        block_size=cfg.sgbm_block_size,
-        lr_check=cfg.sgbm_lr_check,
-        scale=cfg.sgbm_scale,
-    )
+    stereo_cfg = stereo_config(cfg)
 
     per_seq: dict[str, list[dict]] = {n: [] for n in args.features}
     for seed in args.seeds:
@@ -289,7 +279,11 @@ def main(argv: list[str] | None = None) -> int:
             scene = Scene(scfg)
             frames = [scene.render(k) for k in range(args.frames)]
             rect = Rectification(scene.calibration)
-            views = rectified_views(scene, frames, rect)
+            views = rectified_views(frames, rect)
+            for v in views[:: args.every]:  # one SGBM map per start frame, for every feature
+                v["disparity"] = sgbm_disparity(
+                    v["left"], v["right"], rect.K[0, 0], rect.baseline_mm, stereo_cfg
+                )
             print(
                 f"[synth_matches] {kind} seed {seed}: rendered in {time.perf_counter() - t0:.0f} s",
                 file=sys.stderr,
@@ -299,7 +293,7 @@ def main(argv: list[str] | None = None) -> int:
                 def match(f0, f1, method=method, mopts=mopts):
                     return match_features(f0, f1, method=method, **mopts)
 
-                r = score_sequence(views, rect, ex, match, stereo_cfg, args.steps, args.every)
+                r = score_sequence(views, rect, ex, match, args.steps, args.every)
                 r.update({"kind": kind, "seed": seed})
                 per_seq[name].append(r)
     results = {

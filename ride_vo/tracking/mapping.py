@@ -32,6 +32,20 @@ def rgb_at(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return img[p[:, 1], p[:, 0]][:, ::-1].astype(np.uint8)  # BGR -> RGB
 
 
+def stereo_config(cfg: TrackerConfig) -> Any:
+    """The :class:`ride_vo.stereo_depth.StereoConfig` of the tracker's settings (the SGBM
+    that gives keyframes their depth)."""
+    from ride_vo.stereo_depth import StereoConfig
+
+    return StereoConfig(
+        min_depth_mm=cfg.min_depth_mm,
+        max_depth_mm=cfg.max_depth_mm,
+        block_size=cfg.sgbm_block_size,
+        lr_check=cfg.sgbm_lr_check,
+        scale=cfg.sgbm_scale,
+    )
+
+
 class Map:
     """Keyframes, landmarks (:class:`Landmarks`: world points, mm, and colours) and
     observations, with their stats."""
@@ -44,18 +58,12 @@ class Map:
         rect: Any,
         right_extractor: Callable[[], Callable[[np.ndarray], Features]],
     ) -> None:
-        from ride_vo.stereo_depth import StereoConfig, size_problem
+        from ride_vo.stereo_depth import size_problem
 
         self.cfg, self.K, self.baseline, self.rect = cfg, K, baseline_mm, rect
         self._right_extractor_factory = right_extractor
         self._right_extractor: Callable[[np.ndarray], Features] | None = None
-        self.stereo_cfg = StereoConfig(
-            min_depth_mm=cfg.min_depth_mm,
-            max_depth_mm=cfg.max_depth_mm,
-            block_size=cfg.sgbm_block_size,
-            lr_check=cfg.sgbm_lr_check,
-            scale=cfg.sgbm_scale,
-        )
+        self.stereo_cfg = stereo_config(cfg)
         # why SGBM cannot run at this calibration's size (None: it can); raised at the
         # first keyframe that needs it, since every one would fail
         self._sgbm_problem = size_problem(rect.size, K[0, 0], baseline_mm, self.stereo_cfg)
