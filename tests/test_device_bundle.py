@@ -99,6 +99,8 @@ def test_bundle_writes_bins_links_and_the_plan(tmp_path, monkeypatch, capsys):
         for name in meta["files"]:
             placed[name] = out / f"b{k}" / name
     assert len(placed) == 200 + 6 + 1  # frames, the other sources' files, the wheel
+    last = json.loads((out / f"b{n}" / "BIN.json").read_text())["files"]
+    assert "wheels/e2cnn-0.2.3-py3-none-any.whl" in last  # with the training call
     src = data / "scared_d9_640" / "left" / "frame_00001.jpg"
     assert os.path.samefile(placed["data/scared_d9_640/left/frame_00001.jpg"], src)  # a link
     assert "call 3/3" in capsys.readouterr().out
@@ -174,3 +176,17 @@ def test_device_gpu_trains_from_the_bins_and_returns_the_run(tmp_path):
         assert (out / f).is_file(), f
     assert "device: cpu" in (out / "train_gpu.txt").read_text()
     assert len(list(out.iterdir())) <= 8  # what a device call brings back
+
+
+def test_device_gpu_speed_writes_the_table_into_out(tmp_path):
+    pytest.importorskip("torch")
+    pytest.importorskip("e2cnn")
+    bins, out = tmp_path / "bins", tmp_path / "out"
+    (bins / "b1" / "wheels").mkdir(parents=True)
+    _wheel(bins / "b1" / "wheels" / "ride_device_probe-0.1-py3-none-any.whl")
+    args = ["speed", "--dry-run", "--backend", "torch", "--models", "ride-t"]
+    r = _device(args, bins, tmp_path / "work", out, timeout=300)
+    assert r.returncode == 0, (r.stdout[-1500:], r.stderr[-1500:])
+    assert (tmp_path / "work" / "site" / "ride_device_probe").is_dir()
+    assert "| ride-t | trained | fp32 | torch cpu |" in (out / "gpu.md").read_text()
+    assert (out / "gpu_speed.json").is_file()

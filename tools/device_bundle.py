@@ -12,8 +12,9 @@ frames 1-100 with the calibration (never the evaluation frames 101-191), ``train
 and, if present, the two training renders in ``checkpoints/synth_train`` -- and the e2cnn
 wheel into bins ``.device/b1..bN``, each small enough to travel beside the tree, and
 prints the calls: the first N - 1 stage their bin (files carried into an ignored folder
-stay on the machine while it is held), the last carries its bin and trains with
-``tools/device_gpu.sh``. The bins, the manifest and the plan (``.device/plan.json``) are
+stay on the machine while it is held), the last carries its bin (with the wheel) and trains
+with ``tools/device_gpu.sh``, and a call after it on the same machine may run the GPU speed
+table (``tools/device_gpu.sh speed``). The bins, the manifest and the plan (``.device/plan.json``) are
 ignored by git.
 """
 
@@ -188,10 +189,20 @@ def main(argv: list[str] | None = None) -> int:
             return fail(str(e))
     sources = dict(files)
     sources.update({f"wheels/{w.name}": w for w in wheels})
+    data_files = [(n, s.stat().st_size) for n, s in sources.items() if not n.startswith("wheels/")]
     try:
-        bins = plan_bins([(n, s.stat().st_size) for n, s in sources.items()], budget)
+        bins = plan_bins(data_files, budget)
     except ValueError as e:
         return fail(str(e))
+    # the wheels go with the last call (the training call), which the speed call follows
+    wheel_names = sorted(n for n in sources if n.startswith("wheels/"))
+    if wheel_names:
+        need = sum(sources[n].stat().st_size for n in wheel_names)
+        used = sum(sources[n].stat().st_size for n in bins[-1]) if bins else budget
+        if bins and used + need <= budget:
+            bins[-1] = sorted(bins[-1] + wheel_names)
+        else:
+            bins.append(wheel_names)
     n = len(bins)
     plan = {
         "tree_mib": round(tree / MIB, 2),
@@ -236,6 +247,10 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"call {k + 1}/{n}: run(carry={json.dumps(c['carry'])}, command={c['command']!r}, timeout_s={c['timeout_s']})"
         )
+    print(
+        "then, on the same machine: run(carry=[], command='bash tools/device_gpu.sh speed', "
+        "timeout_s=300) for the GPU speed table"
+    )
     if n > 1:
         print(
             "make the calls back to back: a machine left idle is given back, and its staged bins with it"

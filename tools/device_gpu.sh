@@ -5,6 +5,7 @@ usage() {
   cat <<'TXT'
 usage: bash tools/device_gpu.sh stage
        bash tools/device_gpu.sh train CONFIG [--minutes M] [tools/train_gpu.sh options...]
+       bash tools/device_gpu.sh speed [tools/gpu_speed.py options...]
 
 Runs on the device machine, over bins that `python tools/device_bundle.py` packed here and
 the device calls carried there (.device/b1 ... .device/bN; the plan it prints names the
@@ -16,6 +17,9 @@ calls):
           comes back into $OUT: last.pt, best.pt, train.csv, val.csv, config.json,
           train.log, train_gpu.txt (7 files, under the tool's 8). Copy the first five
           into model/training/CONFIG/ to keep the run.
+  speed   installs the bins' wheels and runs tools/gpu_speed.sh into $OUT (gpu.md,
+          gpu_speed.json): onnxruntime with CUDA where it is there, else the same network
+          in PyTorch on CUDA (--backend auto)
 A bin missing (the machine was given back between calls, which empties it) stops `train`
 with exit 2 before anything runs. PYTHON=... picks the interpreter (default python3),
 DEVICE_BINS the bins' folder (default .device), DEVICE_WORK the scratch folder (default
@@ -41,12 +45,30 @@ present() {  # prints "k of N" per bin found, returns the number missing
   done
   return "$missing"
 }
+WORK=${DEVICE_WORK:-/tmp/ride_device}
+install_wheels() {  # the bins' wheels into $WORK/site, put on PYTHONPATH
+  mkdir -p "$WORK/site"
+  shopt -s nullglob
+  local wheels=("$BINS"/b*/wheels/*.whl)
+  shopt -u nullglob
+  if [ ${#wheels[@]} -gt 0 ]; then
+    "$PY" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+      --target "$WORK/site" "${wheels[@]}"
+  fi
+  export PYTHONPATH="$WORK/site:$PWD${PYTHONPATH:+:$PYTHONPATH}"
+}
 case "$MODE" in
   stage)
     present || true
     exit 0 ;;
+  speed)
+    install_wheels
+    dest=${OUT:-runs}
+    mkdir -p "$dest"
+    PYTHON="$PY" bash tools/gpu_speed.sh -o "$dest/gpu.md" --json "$dest/gpu_speed.json" "$@"
+    exit $? ;;
   train) ;;
-  *) echo "device_gpu.sh: unknown command '$MODE' (stage or train)" >&2; exit 2 ;;
+  *) echo "device_gpu.sh: unknown command '$MODE' (stage, train or speed)" >&2; exit 2 ;;
 esac
 CONFIG=${1:?device_gpu.sh train: CONFIG missing (ride-t, ride-p, ...)}
 shift
@@ -62,15 +84,10 @@ if ! present; then
   echo "device_gpu.sh: bins missing: carry them again (the machine was given back between calls?)" >&2
   exit 2
 fi
-WORK=${DEVICE_WORK:-/tmp/ride_device}
 rm -rf "$WORK"
-mkdir -p "$WORK/site" "$WORK/data" "$WORK/synth"
+mkdir -p "$WORK/data" "$WORK/synth"
+install_wheels
 shopt -s nullglob
-wheels=("$BINS"/b*/wheels/*.whl)
-if [ ${#wheels[@]} -gt 0 ]; then
-  "$PY" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target "$WORK/site" "${wheels[@]}"
-fi
-export PYTHONPATH="$WORK/site:$PWD${PYTHONPATH:+:$PYTHONPATH}"
 # one data folder and one renders folder from every bin's parts (links, nothing copied)
 for b in "$BINS"/b*/; do
   b=$(cd "$b" && pwd)

@@ -13,6 +13,13 @@ ride-t; ride from the model folder when it is there, else random weights exporte
 the row says why it is missing. Tracker: ``ride-vo run`` on the bundled sample with
 ``--device cuda`` for ride-t (native size, the GPU default) and ride, fps end to end.
 
+``--backend torch`` (``auto`` picks it where onnxruntime has no CUDA but PyTorch does, as on
+the lent device machines, which cannot be given the 239 MiB onnxruntime-gpu wheel) times the
+same network in PyTorch instead: the exported graph's module (``ride_vo.ride.export``: the
+plain network and its raw-layout tail) on CUDA in float32 and under float16 autocast, from
+``model/<name>.pt`` or random weights, the network only (the extractor's keypoint selection
+is not timed there; the tracker rows then run the extractor on the CPU and say so).
+
 Without CUDA the script says so and, unless ``--dry-run``, exits 3 without writing the
 table; ``--dry-run`` runs the same code on the CPU with tiny sizes (what tests check).
 """
@@ -41,6 +48,61 @@ def cuda_available() -> bool:
     except ImportError:
         return False
     return "CUDAExecutionProvider" in ort.get_available_providers()
+
+
+def torch_cuda_available() -> bool:
+    try:
+        import torch
+    except ImportError:
+        return False
+    return bool(torch.cuda.is_available())
+
+
+def time_network_torch(
+    name: str, precision: str, device: str, size: tuple[int, int], iters: int, warmup: int
+) -> dict:
+    """The exported graph's module (plain network + raw-layout tail) in PyTorch: median ms
+    of one forward pass on a (1, 1, H, W) input, synchronised; float16 under autocast."""
+    import torch
+
+    from ride_vo.ride import export as ex
+    from ride_vo.ride.network import random_model
+
+    ckpt = ROOT / "model" / f"{name}.pt"
+    if ckpt.is_file():
+        plain, cfg, _ = ex.plain_network(ckpt)
+        note = "trained"
+    else:
+        plain, cfg, _ = ex.plain_network(random_model(name, 0))
+        note = "random weights"
+    net = ex._ExportWrapper(plain, cfg, "raw").eval().to(device)
+    w, h = size
+    x = torch.rand(1, 1, h, w, device=device)
+    use_amp = precision == "fp16"
+    amp_dtype = torch.float16 if device == "cuda" else torch.bfloat16
+
+    def run() -> None:
+        with torch.inference_mode(), torch.autocast(device, dtype=amp_dtype, enabled=use_amp):
+            net(x)
+        if device == "cuda":
+            torch.cuda.synchronize()
+
+    for _ in range(warmup):
+        run()
+    times = []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        run()
+        times.append(time.perf_counter() - t0)
+    ms = 1e3 * statistics.median(times)
+    return {
+        "note": note,
+        "providers": [f"torch {device}"],
+        "network_ms": ms,
+        "extract_ms": float("nan"),
+        "fps": 1e3 / ms,
+        "fps_of": "network",
+    }
 
 
 def fp16_copy(src: Path, dst: Path) -> Path:
@@ -140,17 +202,27 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frames", type=int, default=100, help="tracker frames (default 100)")
     p.add_argument("--models", default="ride-t,ride", help="learned models (default ride-t,ride)")
     p.add_argument("--dry-run", action="store_true", help="CPU, 160x128, 1 iteration, 4 frames")
+    p.add_argument("--backend", choices=("auto", "ort", "torch"), default="auto",
+                   help="extraction through onnxruntime (ort) or the same network in PyTorch "
+                   "(torch); auto: ort with CUDA, else torch with CUDA")  # fmt: skip
     a = p.parse_args(argv)
     cuda = cuda_available()
-    if not cuda and not a.dry_run:
+    backend = a.backend
+    if backend == "auto":
+        backend = "torch" if not cuda and torch_cuda_available() else "ort"
+    if not a.dry_run and backend == "ort" and not cuda:
         print("gpu_speed: onnxruntime has no CUDAExecutionProvider here (install the gpu extra "
               "on a machine with an NVIDIA GPU); nothing measured", file=sys.stderr)  # fmt: skip
+        return 3
+    if not a.dry_run and backend == "torch" and not torch_cuda_available():
+        print("gpu_speed: PyTorch has no CUDA here; nothing measured", file=sys.stderr)
         return 3
     if a.dry_run:
         providers, device, size, iters, warmup, frames = ["CPUExecutionProvider"], "cpu", (160, 128), 1, 0, 4  # fmt: skip
     else:
         providers, device, size = ["CUDAExecutionProvider", "CPUExecutionProvider"], "cuda", (640, 512)  # fmt: skip
         iters, warmup, frames = a.iters, a.warmup, a.frames
+    track_device = device if backend == "ort" else "cpu"  # torch: onnxruntime is on the CPU
     rows, track_rows = [], []
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="gpu-speed-") as tmp:
@@ -158,6 +230,19 @@ def main(argv: list[str] | None = None) -> int:
         mdir = work / "models"
         mdir.mkdir()
         for name in [m.strip() for m in a.models.split(",") if m.strip()]:
+            if backend == "torch":
+                for prec in ("fp32", "fp16"):
+                    row = {"model": name, "precision": prec, "note": "-"}
+                    try:
+                        row.update(time_network_torch(name, prec, device, size, iters, warmup))
+                    except Exception as e:  # noqa: BLE001 - a row says what failed
+                        row["error"] = f"{type(e).__name__}: {str(e).splitlines()[0][:160]}"
+                    rows.append(row)
+                path, _ = model_for(name, work)
+                if path is not None:  # the tracker rows' models
+                    for f in (path, path.with_suffix(".json")):
+                        (mdir / f"{name}{f.suffix}").write_bytes(f.read_bytes())
+                continue
             path, note = model_for(name, work)
             if path is None:
                 rows.append({"model": name, "precision": "-", "note": note})
@@ -175,7 +260,9 @@ def main(argv: list[str] | None = None) -> int:
         for name in ("orb", "ride-t", "ride"):
             if name != "orb" and not (mdir / f"{name}.onnx").is_file():
                 continue
-            track_rows.append({"features": name, **time_tracker(name, device, frames, work, mdir)})
+            track_rows.append(
+                {"features": name, **time_tracker(name, track_device, frames, work, mdir)}
+            )
     elapsed = time.perf_counter() - t_start
     gpu = "CPU (dry run)" if a.dry_run else _gpu_name()
     lines = [
@@ -190,11 +277,19 @@ def main(argv: list[str] | None = None) -> int:
         "| model | weights | precision | provider | network ms | extract ms | frames/s |",
         "|---|---|---|---|---:|---:|---:|",
     ]
+    if backend == "torch":
+        lines[-4:-3] = [
+            "Extraction timed in PyTorch (`--backend torch`: onnxruntime has no CUDA here), "
+            f"the network alone at {size[0]}x{size[1]}, median of {iters} after {warmup} "
+            "warm-up runs; frames/s of the network (the extractor's keypoint selection not "
+            "timed):"
+        ]
     for r in rows:
         if "fps" in r:
+            ext = "-" if r["extract_ms"] != r["extract_ms"] else f"{r['extract_ms']:.1f}"
             lines.append(
                 f"| {r['model']} | {r['note']} | {r['precision']} | {r['providers'][0]} | "
-                f"{r['network_ms']:.1f} | {r['extract_ms']:.1f} | {r['fps']:.1f} |"
+                f"{r['network_ms']:.1f} | {ext} | {r['fps']:.1f} |"
             )
         else:
             lines.append(
@@ -204,7 +299,7 @@ def main(argv: list[str] | None = None) -> int:
     lines += [
         "",
         f"Tracker on the bundled sample ({SAMPLE.name}, frames 0-{frames - 1}, "
-        f"`--device {device}`, no recording):",
+        f"`--device {track_device}`, no recording):",
         "",
         "| features | input size | frames posed | frames/s (tracking loop) | frames/s (whole process) |",
         "|---|---|---|---:|---:|",
