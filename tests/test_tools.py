@@ -350,6 +350,19 @@ def test_train_gpu_runs_on_the_cpu_within_its_limit_and_resumes(tmp_path: Path):
         iterations.append(report.split("iterations: ")[1].split("\n")[0])
     first_end = int(iterations[0].split(" -> ")[1].split()[0])
     assert first_end > 0 and iterations[1].startswith(f"{first_end} -> ")
+    # --init-from: a new run from a checkpoint's weights and iteration, in a fresh DEST only
+    state = dest / "ride-tiny" / "last.pt"
+    end = int(iterations[1].split(" -> ")[1].split()[0])
+    r = subprocess.run(cmd + ["--init-from", str(state)], capture_output=True, text=True,
+                       timeout=300, env=env)  # fmt: skip
+    assert r.returncode == 2 and "starts a new run" in r.stderr
+    fresh = cmd[: cmd.index("--dest") + 1] + [str(tmp_path / "fresh")] + cmd[cmd.index("--dest") + 2 :]  # fmt: skip
+    r = subprocess.run(fresh + ["--init-from", str(state)], capture_output=True, text=True,
+                       timeout=300, env=env)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-2000:]
+    report = (tmp_path / "fresh" / "train_gpu.txt").read_text()
+    assert f"iterations: {end} -> " in report and "optimiser state restored" not in r.stderr
+    assert float(report.split("trainer seconds (steps and validation): ")[1].split()[0]) < 60
 
 
 def test_swap_detector_crossed_rows_equal_own_rows_for_one_model(tmp_path, capsys):

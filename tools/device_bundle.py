@@ -163,6 +163,13 @@ def main(argv: list[str] | None = None) -> int:
         "--config", default="ride-t", help="the network the last call trains (default ride-t)"
     )
     ap.add_argument("--minutes", type=float, default=8.0, help="its training minutes (default 8)")
+    ap.add_argument(
+        "--start",
+        choices=("shipped", "state"),
+        default="shipped",
+        help="start from the shipped model/CONFIG.pt (a new run, default) or continue the "
+        "committed state in model/training/CONFIG/",
+    )
     ap.add_argument("--check", action="store_true", help="print the plan, write nothing")
     args = ap.parse_args(argv)
 
@@ -170,6 +177,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"device_bundle: {msg}", file=sys.stderr)
         return 2
 
+    if args.start == "shipped" and not (ROOT / "model" / f"{args.config}.pt").is_file():
+        return fail(f"model/{args.config}.pt does not exist: use --start state")
     try:
         files = training_files(args.data, None if args.no_synth else args.synth)
     except FileNotFoundError as e:
@@ -221,6 +230,7 @@ def main(argv: list[str] | None = None) -> int:
         last = k == n - 1
         cmd = (
             f"bash tools/device_gpu.sh train {args.config} --minutes {args.minutes:g}"
+            + (f" --init-from model/{args.config}.pt" if args.start == "shipped" else "")
             if last
             else "bash tools/device_gpu.sh stage"
         )

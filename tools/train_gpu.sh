@@ -6,7 +6,8 @@ usage() {
 usage: bash tools/train_gpu.sh CONFIG [--minutes M] [--dest DIR] [--device DEV] [ride-vo train options...]
 
 Continues CONFIG's run (ride-t, ride, ...) from its committed state model/training/CONFIG/
-(or, if there is none, from the shipped model/CONFIG.pt) at the paper's settings: 182 px
+(or, if there is none, from the shipped model/CONFIG.pt; --init-from CKPT starts a new run
+from CKPT's weights and iteration instead, with Adam fresh) at the paper's settings: 182 px
 crops, batch 2, fp16 autocast on CUDA. It stops by itself after M minutes (default 9,
 export included; no iteration cap, since the committed ride-t run already has the paper's
 100,000: --iterations N sets one), then writes into DEST (default $OUT when set, as on the
@@ -32,12 +33,14 @@ shift
 MINUTES=9
 DEST=${OUT:-runs/gpu}
 DEVICE=
+INIT=
 EXTRA=()
 while [ $# -gt 0 ]; do
   case "$1" in
     --minutes) MINUTES=$2; shift 2 ;;
     --dest) DEST=$2; shift 2 ;;
     --device) DEVICE=$2; shift 2 ;;
+    --init-from) INIT=$2; shift 2 ;;
     -h|--help) usage; exit 0 ;;
     *) EXTRA+=("$1"); shift ;;
   esac
@@ -67,7 +70,11 @@ else
   [ -d "$DATA/train_extra" ] && SOURCES+=("$DATA/train_extra")
 fi
 START=()
-if [ -f "$RUN/last.pt" ]; then
+if [ -n "$INIT" ]; then
+  [ -f "$INIT" ] || { echo "train_gpu.sh: --init-from $INIT: no such checkpoint" >&2; exit 2; }
+  [ -f "$RUN/last.pt" ] && { echo "train_gpu.sh: $RUN/last.pt exists: --init-from starts a new run (another --dest, or drop --init-from to resume it)" >&2; exit 2; }
+  START=(--init-from "$INIT")
+elif [ -f "$RUN/last.pt" ]; then
   START=(--resume)
 elif [ -f "model/training/$CONFIG/last.pt" ]; then
   cp model/training/"$CONFIG"/{last.pt,train.csv,val.csv,config.json} "$RUN"/ 2>/dev/null || true
@@ -78,7 +85,9 @@ elif [ -f "model/$CONFIG.pt" ]; then
 fi
 # the export and the bookkeeping get the last 45 s of the budget
 LIMIT=$("$PY" -c "print(max(10.0, $MINUTES * 60 - 45))")
-START_AT=$("$PY" -c "import sys,torch; c=torch.load(sys.argv[1],weights_only=False) if sys.argv[1] else {}; print(f\"{c.get('iteration',0)}:{c.get('elapsed_s',0.0)}\")" "$([ -f "$RUN/last.pt" ] && echo "$RUN/last.pt")" 2>/dev/null || echo 0:0)
+START_FROM=
+if [ -n "$INIT" ]; then START_FROM=$INIT; elif [ -f "$RUN/last.pt" ]; then START_FROM=$RUN/last.pt; fi
+START_AT=$("$PY" -c "import sys,torch; c=torch.load(sys.argv[1],map_location='cpu',weights_only=False) if sys.argv[1] else {}; m=dict(c.get('info') or {}); m.update({k: c[k] for k in ('iteration', 'elapsed_s') if k in c}); print(f\"{int(m.get('iteration') or 0)}:{float(m.get('elapsed_s') or 0.0)}\")" "$START_FROM" 2>/dev/null || echo 0:0)
 t0=$(date +%s)
 "$PY" -m ride_vo.cli train --config "$CONFIG" --data "${SOURCES[@]}" --out "$RUN" "${START[@]}" \
   --iterations 10000000 --crop-size 182 --batch 2 --val-every 100 --val-pairs 6 \
