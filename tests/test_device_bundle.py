@@ -190,3 +190,13 @@ def test_device_gpu_speed_writes_the_table_into_out(tmp_path):
     assert (tmp_path / "work" / "site" / "ride_device_probe").is_dir()
     assert "| ride-t | trained | fp32 | torch cpu |" in (out / "gpu.md").read_text()
     assert (out / "gpu_speed.json").is_file()
+
+
+def test_the_tree_leaves_room_for_the_training_data():
+    """A device call carries 64 MiB with the working tree: at 45 MiB of tree the ~50 MiB of
+    real training data still travel in three calls (tools/device_bundle.py). Finished
+    experiments' states belong at the tag training-states-archive, not in the tree."""
+    if not (ROOT / ".git").exists():
+        pytest.skip("not a git checkout")
+    tree = _load().tree_bytes(ROOT)
+    assert tree < 45 * MIB, f"the working tree is {tree / MIB:.1f} MiB"
