@@ -49,7 +49,7 @@ def wheel_env(tmp_path_factory) -> dict[str, Path]:
     tmp = tmp_path_factory.mktemp("wheel")
     src = tmp / "src"  # a copy, so the build leaves no build/ or egg-info in the repository
     src.mkdir()
-    for name in ("pyproject.toml", "README.md"):
+    for name in ("pyproject.toml", "README.md", "LICENSE"):
         shutil.copy(REPO / name, src / name)
     shutil.copytree(REPO / "ride_vo", src / "ride_vo", ignore=shutil.ignore_patterns("__pycache__"))
     dist = tmp / "dist"
@@ -80,6 +80,8 @@ def test_wheel_carries_the_shipped_models(wheel_env) -> None:
         assert f"ride_vo/models/{name}.onnx" in names
         assert f"ride_vo/models/{name}.json" in names
     assert not any(n.endswith(".pt") for n in names)  # torch checkpoints stay in model/
+    (lic,) = [n for n in names if n.endswith(".dist-info/licenses/LICENSE")]
+    assert "MIT License" in zipfile.ZipFile(wheel_env["wheel"]).read(lic).decode()
 
 
 def test_installed_package_finds_its_models(wheel_env) -> None:
