@@ -24,6 +24,8 @@ A bin missing (the machine was given back between calls, which empties it) stops
 with exit 2 before anything runs. PYTHON=... picks the interpreter (default python3),
 DEVICE_BINS the bins' folder (default .device), DEVICE_WORK the scratch folder (default
 /tmp/ride_device: site/ for the wheels, data/ and synth/ for the links, gpu/ for the run).
+Where ../shared/data and checkpoints/synth_train do not exist, links to data/ and synth/
+are made there, so the run names its sources as a run on the development machine does.
 TXT
 }
 case "${1:-}" in -h|--help|"") usage; exit 0 ;; esac
@@ -95,9 +97,22 @@ for b in "$BINS"/b*/; do
   if [ -d "$b/synth" ]; then cp -rs "$b/synth/." "$WORK/synth/"; fi
 done
 shopt -u nullglob
-export RIDE_VO_SHARED_DATA="$WORK/data"
+# where nothing is there, the data and renders go where a checkout here finds them
+# (../shared/data, checkpoints/synth_train), so that the run's data list names the same
+# sources as the committed run's; else they are read from $WORK
+if [ ! -e ../shared/data ] && mkdir -p ../shared 2>/dev/null && ln -s "$WORK/data" ../shared/data 2>/dev/null; then
+  unset RIDE_VO_SHARED_DATA
+else
+  export RIDE_VO_SHARED_DATA="$WORK/data"
+fi
 # the renders when they travelled, else tools/train_gpu.sh makes them (about a minute)
-if [ -n "$(ls -A "$WORK/synth")" ]; then export SYNTH="$WORK/synth"; fi
+if [ -n "$(ls -A "$WORK/synth")" ]; then
+  if [ ! -e checkpoints/synth_train ] && mkdir -p checkpoints && ln -s "$WORK/synth" checkpoints/synth_train; then
+    unset SYNTH
+  else
+    export SYNTH="$WORK/synth"
+  fi
+fi
 "$PY" -c "import torch, e2cnn; print('torch', torch.__version__, 'cuda', torch.cuda.is_available(), 'e2cnn', e2cnn.__version__ if hasattr(e2cnn, '__version__') else 'ok')"
 PYTHON="$PY" bash tools/train_gpu.sh "$CONFIG" --minutes "$MINUTES" --dest "$WORK/gpu" "${EXTRA[@]}"
 if [ -n "${OUT:-}" ]; then
