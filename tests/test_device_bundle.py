@@ -84,12 +84,15 @@ def test_bundle_writes_bins_links_and_the_plan(tmp_path, monkeypatch, capsys):
     (wheels / "e2cnn-0.2.3-py3-none-any.whl").write_bytes(b"w" * 1000)
     out = tmp_path / ".device"
     monkeypatch.setattr(mod, "tree_bytes", lambda root: 0)
+    (out / "b9").mkdir(parents=True)  # an earlier bundle's bin: removed, never carried along
+    (out / "b9" / "BIN.json").write_text("{}")
     argv = ["--data", str(data), "--no-synth", "--wheels", str(wheels), "--out", str(out),
             "--limit-mib", "2.5", "--margin-mib", "1"]  # fmt: skip
     assert mod.main(argv) == 0
     plan = json.loads((out / "plan.json").read_text())
     n = len(plan["bins"])
     assert n == 3 and all(b["mib"] <= 1.5 for b in plan["bins"])
+    assert not (out / "b9").exists()
     assert [c["command"].split()[2] for c in plan["calls"]] == ["stage"] * (n - 1) + ["train"]
     assert plan["calls"][-1]["carry"] == [f".device/b{n}"]
     placed = {}

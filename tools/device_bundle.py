@@ -238,9 +238,8 @@ def main(argv: list[str] | None = None) -> int:
             {"carry": [f".device/b{k + 1}"], "command": cmd, "timeout_s": 600 if last else 120}
         )
     if not args.check:
-        for k in range(n):
-            d = args.out / f"b{k + 1}"
-            if d.exists():
+        for d in args.out.glob("b[0-9]*"):  # every earlier bundle's bins
+            if d.is_dir():
                 shutil.rmtree(d)
         for k, b in enumerate(bins):
             d = args.out / f"b{k + 1}"

@@ -91,8 +91,9 @@ mkdir -p "$WORK/data" "$WORK/synth"
 install_wheels
 shopt -s nullglob
 # one data folder and one renders folder from every bin's parts (links, nothing copied)
-for b in "$BINS"/b*/; do
-  b=$(cd "$b" && pwd)
+NBINS=$("$PY" -c "import json,sys; print(json.load(open(sys.argv[1]))['of'])" "$BINS/b1/BIN.json")
+for k in $(seq 1 "$NBINS"); do  # this bundle's bins only
+  b=$(cd "$BINS/b$k" && pwd)
   if [ -d "$b/data" ]; then cp -rs "$b/data/." "$WORK/data/"; fi
   if [ -d "$b/synth" ]; then cp -rs "$b/synth/." "$WORK/synth/"; fi
 done
