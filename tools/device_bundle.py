@@ -162,7 +162,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--config", default="ride-t", help="the network the last call trains (default ride-t)"
     )
-    ap.add_argument("--minutes", type=float, default=8.0, help="its training minutes (default 8)")
+    ap.add_argument(
+        "--minutes",
+        type=float,
+        default=7.0,
+        help="its training minutes (default 7: with the machine's start, two staging calls "
+        "and the speed call, inside a session's 15 device minutes)",
+    )
     ap.add_argument(
         "--start",
         choices=("shipped", "state"),

@@ -13,7 +13,7 @@ calls):
   stage   says which bins are on the machine (the staging calls' command)
   train   checks that every bin is there, installs their wheels (e2cnn) into a folder on
           PYTHONPATH, lays their data out as one data folder, and runs
-          `bash tools/train_gpu.sh CONFIG --minutes M` (default 8) on it, then copies what
+          `bash tools/train_gpu.sh CONFIG --minutes M` (default 7) on it, then copies what
           comes back into $OUT: last.pt, best.pt, train.csv, val.csv, config.json,
           train.log, train_gpu.txt (7 files, under the tool's 8). Copy the first five
           into model/training/CONFIG/ to keep the run.
@@ -74,7 +74,7 @@ case "$MODE" in
 esac
 CONFIG=${1:?device_gpu.sh train: CONFIG missing (ride-t, ride-p, ...)}
 shift
-MINUTES=8
+MINUTES=7
 EXTRA=()
 while [ $# -gt 0 ]; do
   case "$1" in
