@@ -15,8 +15,9 @@ calls):
           PYTHONPATH, lays their data out as one data folder, and runs
           `bash tools/train_gpu.sh CONFIG --minutes M` (default 7) on it, then copies what
           comes back into $OUT: last.pt, best.pt, train.csv, val.csv, config.json,
-          train.log, train_gpu.txt (7 files, under the tool's 8). Copy the first five
-          into model/training/CONFIG/ to keep the run.
+          train.log, train_gpu.txt (7 files, under the tool's 8). To keep the run, copy
+          the first five into model/training/CONFIG-gpu/ (a new run, --init-from) or
+          model/training/CONFIG/ (the committed state continued).
   speed   installs the bins' wheels and runs tools/gpu_speed.sh into $OUT (gpu.md,
           gpu_speed.json): onnxruntime with CUDA where it is there, else the same network
           in PyTorch on CUDA (--backend auto)
