@@ -175,9 +175,10 @@ def test_device_gpu_trains_from_the_bins_and_returns_the_run(tmp_path):
     assert r.returncode == 0, (r.stdout[-1500:], r.stderr[-1500:])
     assert (work / "site" / "ride_device_probe" / "__init__.py").is_file()
     assert (work / "data" / "imgs" / "f0.png").is_symlink()
-    for f in ("last.pt", "train.csv", "config.json", "train_gpu.txt"):
+    for f in ("last.pt", "train.csv", "config.json", "train_gpu.txt", "train.log"):
         assert (out / f).is_file(), f
     assert "device: cpu" in (out / "train_gpu.txt").read_text()
+    assert "time limit of 10 s reached" in (out / "train.log").read_text()
     assert len(list(out.iterdir())) <= 8  # what a device call brings back
 
 

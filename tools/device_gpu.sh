@@ -15,7 +15,7 @@ calls):
           PYTHONPATH, lays their data out as one data folder, and runs
           `bash tools/train_gpu.sh CONFIG --minutes M` (default 7) on it, then copies what
           comes back into $OUT: last.pt, best.pt, train.csv, val.csv, config.json,
-          train.log, train_gpu.txt (7 files, under the tool's 8). To keep the run, copy
+          train.log (the run's output), train_gpu.txt (7 files, under the tool's 8). To keep the run, copy
           the first five into model/training/CONFIG-gpu/ (a new run, --init-from) or
           model/training/CONFIG/ (the committed state continued).
   speed   installs the bins' wheels and runs tools/gpu_speed.sh into $OUT (gpu.md,
@@ -116,11 +116,12 @@ if [ -n "$(ls -A "$WORK/synth")" ]; then
   fi
 fi
 "$PY" -c "import torch, e2cnn; print('torch', torch.__version__, 'cuda', torch.cuda.is_available(), 'e2cnn', e2cnn.__version__ if hasattr(e2cnn, '__version__') else 'ok')"
-PYTHON="$PY" bash tools/train_gpu.sh "$CONFIG" --minutes "$MINUTES" --dest "$WORK/gpu" "${EXTRA[@]}"
+mkdir -p "$WORK/gpu"
+PYTHON="$PY" bash tools/train_gpu.sh "$CONFIG" --minutes "$MINUTES" --dest "$WORK/gpu" "${EXTRA[@]}" 2>&1 | tee "$WORK/gpu/train.log"
 if [ -n "${OUT:-}" ]; then
-  for f in last.pt best.pt train.csv val.csv config.json train.log; do
-    [ -f "$WORK/gpu/$CONFIG/$f" ] && cp "$WORK/gpu/$CONFIG/$f" "$OUT/"
+  for f in last.pt best.pt train.csv val.csv config.json; do
+    if [ -f "$WORK/gpu/$CONFIG/$f" ]; then cp "$WORK/gpu/$CONFIG/$f" "$OUT/"; fi
   done
-  cp "$WORK/gpu/train_gpu.txt" "$OUT/"
+  cp "$WORK/gpu/train_gpu.txt" "$WORK/gpu/train.log" "$OUT/"
   ls -la "$OUT"
 fi
