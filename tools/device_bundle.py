@@ -204,16 +204,16 @@ def main(argv: list[str] | None = None) -> int:
             return fail(str(e))
     sources = dict(files)
     sources.update({f"wheels/{w.name}": w for w in wheels})
-    data_files = [(n, s.stat().st_size) for n, s in sources.items() if not n.startswith("wheels/")]
+    size = {n: s.stat().st_size for n, s in sources.items()}
     try:
-        bins = plan_bins(data_files, budget)
+        bins = plan_bins([(n, b) for n, b in size.items() if not n.startswith("wheels/")], budget)
     except ValueError as e:
         return fail(str(e))
     # the wheels go with the last call (the training call), which the speed call follows
     wheel_names = sorted(n for n in sources if n.startswith("wheels/"))
     if wheel_names:
-        need = sum(sources[n].stat().st_size for n in wheel_names)
-        used = sum(sources[n].stat().st_size for n in bins[-1]) if bins else budget
+        need = sum(size[n] for n in wheel_names)
+        used = sum(size[n] for n in bins[-1]) if bins else budget
         if bins and used + need <= budget:
             bins[-1] = sorted(bins[-1] + wheel_names)
         else:
@@ -226,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
             {
                 "name": f"b{k + 1}",
                 "files": len(b),
-                "mib": round(sum(sources[f].stat().st_size for f in b) / MIB, 2),
+                "mib": round(sum(size[f] for f in b) / MIB, 2),
             }
             for k, b in enumerate(bins)
         ],

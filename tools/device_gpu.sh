@@ -35,13 +35,14 @@ MODE=$1
 shift
 PY=${PYTHON:-python3}
 BINS=${DEVICE_BINS:-.device}
-present() {  # prints "k of N" per bin found, returns the number missing
+present() {  # prints "k of N" per bin found, sets NBINS=N, returns the number missing
   local n=0 missing=0
   for f in "$BINS"/b*/BIN.json; do
     [ -f "$f" ] || continue
     n=$("$PY" -c "import json,sys; print(json.load(open(sys.argv[1]))['of'])" "$f")
     break
   done
+  NBINS=$n
   if [ "$n" = 0 ]; then echo "no bins under $BINS/ (carry .device/b1 ... as tools/device_bundle.py prints)"; return 1; fi
   for k in $(seq 1 "$n"); do
     if [ -f "$BINS/b$k/BIN.json" ]; then echo "bin $k of $n: here"; else echo "bin $k of $n: MISSING"; missing=$((missing + 1)); fi
@@ -92,7 +93,6 @@ mkdir -p "$WORK/data" "$WORK/synth"
 install_wheels
 shopt -s nullglob
 # one data folder and one renders folder from every bin's parts (links, nothing copied)
-NBINS=$("$PY" -c "import json,sys; print(json.load(open(sys.argv[1]))['of'])" "$BINS/b1/BIN.json")
 for k in $(seq 1 "$NBINS"); do  # this bundle's bins only
   b=$(cd "$BINS/b$k" && pwd)
   if [ -d "$b/data" ]; then cp -rs "$b/data/." "$WORK/data/"; fi

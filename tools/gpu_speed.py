@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import statistics
@@ -65,6 +66,7 @@ def time_network_torch(
     of one forward pass on a (1, 1, H, W) input, synchronised; float16 under autocast."""
     import torch
 
+    from ride_vo.benchmarks.extract import time_call
     from ride_vo.ride import export as ex
     from ride_vo.ride.network import random_model
 
@@ -87,14 +89,7 @@ def time_network_torch(
         if device == "cuda":
             torch.cuda.synchronize()
 
-    for _ in range(warmup):
-        run()
-    times = []
-    for _ in range(iters):
-        t0 = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - t0)
-    ms = 1e3 * statistics.median(times)
+    ms = 1e3 * statistics.median(time_call(run, iters, warmup))
     return {
         "note": note,
         "providers": [f"torch {device}"],
@@ -230,30 +225,23 @@ def main(argv: list[str] | None = None) -> int:
         mdir = work / "models"
         mdir.mkdir()
         for name in [m.strip() for m in a.models.split(",") if m.strip()]:
-            if backend == "torch":
-                for prec in ("fp32", "fp16"):
-                    row = {"model": name, "precision": prec, "note": "-"}
-                    try:
-                        row.update(time_network_torch(name, prec, device, size, iters, warmup))
-                    except Exception as e:  # noqa: BLE001 - a row says what failed
-                        row["error"] = f"{type(e).__name__}: {str(e).splitlines()[0][:160]}"
-                    rows.append(row)
-                path, _ = model_for(name, work)
-                if path is not None:  # the tracker rows' models
-                    for f in (path, path.with_suffix(".json")):
-                        (mdir / f"{name}{f.suffix}").write_bytes(f.read_bytes())
-                continue
             path, note = model_for(name, work)
-            if path is None:
+            if path is not None:  # also the tracker rows' models
+                for f in (path, path.with_suffix(".json")):
+                    (mdir / f"{name}{f.suffix}").write_bytes(f.read_bytes())
+            elif backend == "ort":
                 rows.append({"model": name, "precision": "-", "note": note})
                 continue
-            for f in (path, path.with_suffix(".json")):
-                (mdir / f"{name}{f.suffix}").write_bytes(f.read_bytes())
             for prec in ("fp32", "fp16"):
-                row = {"model": name, "precision": prec, "note": note}
+                row = {"model": name, "precision": prec, "note": note if backend == "ort" else "-"}
                 try:
-                    src = path if prec == "fp32" else fp16_copy(path, work / f"{name}.fp16.onnx")
-                    row.update(time_extraction(src, providers, size, iters, warmup))
+                    if backend == "torch":  # the note comes with the timing
+                        row.update(time_network_torch(name, prec, device, size, iters, warmup))
+                    else:
+                        src = (
+                            path if prec == "fp32" else fp16_copy(path, work / f"{name}.fp16.onnx")
+                        )
+                        row.update(time_extraction(src, providers, size, iters, warmup))
                 except Exception as e:  # noqa: BLE001 - a row says what failed
                     row["error"] = f"{type(e).__name__}: {str(e).splitlines()[0][:160]}"
                 rows.append(row)
@@ -286,7 +274,7 @@ def main(argv: list[str] | None = None) -> int:
         ]
     for r in rows:
         if "fps" in r:
-            ext = "-" if r["extract_ms"] != r["extract_ms"] else f"{r['extract_ms']:.1f}"
+            ext = "-" if math.isnan(r["extract_ms"]) else f"{r['extract_ms']:.1f}"
             lines.append(
                 f"| {r['model']} | {r['note']} | {r['precision']} | {r['providers'][0]} | "
                 f"{r['network_ms']:.1f} | {ext} | {r['fps']:.1f} |"
