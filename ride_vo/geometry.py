@@ -265,6 +265,14 @@ class PnPResult:
         return int(self.inliers.sum())
 
 
+def even_subset(n: int, max_points: int) -> np.ndarray:
+    """Indices of at most ``max_points`` of ``n`` items, evenly spaced (all when ``max_points``
+    is 0 or at least ``n``)."""
+    if max_points <= 0 or n <= max_points:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, max_points).round().astype(np.int64))
+
+
 def pnp_pose(
     X_ref: np.ndarray,
     pts: np.ndarray,
@@ -276,13 +284,16 @@ def pnp_pose(
     seed: int = 0,
     lo_iterations: int = 10,
     lo_method: str = "sigma",
+    max_points: int = 0,
 ) -> PnPResult:
     """Camera pose from 3D points (N,3, mm, reference frame) and their pixels (N,2).
 
     ``cv2.solvePnPRansac`` with USAC (MAGSAC scoring; ``lo_iterations`` of local
     optimisation per new best model, 0 for none, of the kind ``lo_method`` names in
     ``LO_METHODS``), then a Levenberg-Marquardt refinement on the inliers. Returns ``T_cr`` (reference -> camera). ``seed`` is
-    USAC's random state: the result is deterministic for a given seed.
+    USAC's random state: the result is deterministic for a given seed. ``max_points`` > 0
+    runs RANSAC on at most that many correspondences, evenly spaced in the given order; the
+    inliers are then those of all correspondences under its pose, and the refinement uses them.
     """
     X = np.ascontiguousarray(np.asarray(X_ref, dtype=np.float64).reshape(-1, 3))
     p = np.ascontiguousarray(np.asarray(pts, dtype=np.float64).reshape(-1, 2))
@@ -292,14 +303,20 @@ def pnp_pose(
         return fail
     K = np.asarray(K, dtype=np.float64)
     params = _usac_params(threshold_px, confidence, max_iters, seed, lo_iterations, lo_method)
+    sub = even_subset(n, max_points)
     try:
-        ok, _, rvec, tvec, inl = cv2.solvePnPRansac(X, p, K, None, params=params)
+        ok, _, rvec, tvec, inl = cv2.solvePnPRansac(X[sub], p[sub], K, None, params=params)
     except cv2.error:
         return fail
     if not ok or inl is None or len(inl) < 6:
         return fail
     mask = np.zeros(n, bool)
-    mask[np.asarray(inl).reshape(-1)] = True
+    if len(sub) == n:
+        mask[np.asarray(inl).reshape(-1)] = True
+    else:
+        mask = reprojection_errors(K, pose_from_rvec_tvec(rvec, tvec), X, p) < threshold_px
+        if mask.sum() < 6:
+            return fail
     if refine:
         try:
             rvec, tvec = cv2.solvePnPRefineLM(X[mask], p[mask], K, None, rvec, tvec)

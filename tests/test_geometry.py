@@ -129,6 +129,32 @@ def test_pnp_every_local_optimisation_recovers_the_pose(method: str):
     assert res.inliers[bad].mean() < 0.1 and res.inliers[~bad].mean() > 0.9
 
 
+def test_even_subset_spreads_over_the_items_and_keeps_all_when_few():
+    assert np.array_equal(g.even_subset(5, 0), np.arange(5))
+    assert np.array_equal(g.even_subset(5, 8), np.arange(5))
+    sub = g.even_subset(1000, 100)
+    assert len(sub) == 100 and sub[0] == 0 and sub[-1] == 999
+    assert np.all(np.diff(sub) > 0) and np.diff(sub).max() - np.diff(sub).min() <= 1
+
+
+def test_pnp_on_a_subset_scores_every_correspondence():
+    X0, T10, _, p1, bad = _views()
+    full = g.pnp_pose(X0, p1, K, threshold_px=2.0)
+    n = len(X0)
+    res = g.pnp_pose(X0, p1, K, threshold_px=2.0, max_points=n // 3)
+    assert res.ok and len(res.inliers) == n
+    assert g.rotation_angle_deg(res.T_cr[:3, :3] @ T10[:3, :3].T) < 0.2
+    assert np.linalg.norm(res.T_cr[:3, 3] - T10[:3, 3]) < 0.1  # mm
+    # inliers among the correspondences RANSAC never saw, too
+    unseen = np.ones(n, bool)
+    unseen[g.even_subset(n, n // 3)] = False
+    assert res.inliers[unseen & ~bad].mean() > 0.9 and res.inliers[unseen & bad].mean() < 0.1
+    assert abs(int(res.inliers.sum()) - int(full.inliers.sum())) <= 0.02 * n
+    # a budget at least the count is the plain call, exactly
+    same = g.pnp_pose(X0, p1, K, threshold_px=2.0, max_points=n)
+    assert np.array_equal(same.T_cr, full.T_cr) and np.array_equal(same.inliers, full.inliers)
+
+
 def test_pnp_rejects_an_unknown_local_optimisation():
     X0, _, _, p1, _ = _views()
     with pytest.raises(ValueError, match="choose from"):

@@ -281,6 +281,14 @@ def _damaged_sidecar_is_refused(stem: str, change: dict, message: str, tmp_path)
         read_sidecar(tmp_path / f"{stem}.onnx")
 
 
+def test_a_pnp_subset_too_small_for_ransac_is_refused():
+    with pytest.raises(InputError, match=r"pnp_max_points 5 must be 0 \(all\) or at least 6"):
+        TrackerConfig.from_dict({"pnp_max_points": 5})
+    with pytest.raises(InputError, match=r"pnp_max_points -1 must be at least 0"):
+        TrackerConfig.from_dict({"pnp_max_points": -1})
+    assert TrackerConfig.from_dict({"pnp_max_points": 6}).pnp_max_points == 6
+
+
 def test_an_empty_features_name_and_sub_pixel_guided_cells_are_refused(tmp_path, capsys):
     with pytest.raises(
         InputError, match=r"guided_cell_px 1e-300 must be 0 \(off\) or at least 1 px"

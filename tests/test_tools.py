@@ -248,17 +248,24 @@ def test_profile_pose_replays_the_runs_pnp_problems_with_other_local_optimisatio
     root, _ = make_sequence(tmp_path / "seq", n_frames=4)
     out = tmp_path / "pose.json"
     argv = [str(root), "--frames", "0:4", "--features", "orb", "--json", str(out)]
-    assert _load("profile_pose").main([*argv, "--lo", "sigma:10", "inner:3", "sigma:0"]) == 0
+    lo = ["sigma:10", "inner:3", "sigma:0", "sigma:10:100000", "sigma:10:50"]
+    assert _load("profile_pose").main([*argv, "--lo", *lo]) == 0
     (row,) = json.loads(out.read_text())["rows"]
     assert row["pnp_problems"] == 3
-    same, inner, none = row["lo_replay"]
-    assert [x["lo"] for x in row["lo_replay"]] == ["sigma:10", "inner:3", "sigma:0"]
-    # the tracker's own setting, replayed with its seed, lands on the run's poses exactly
-    assert same["rotation_diff_deg_max"] < 1e-4 and same["translation_diff_mm_mean"] < 1e-9
-    assert all(x["cpu_ms_median"] > 0 for x in (same, inner, none))
+    same, inner, none, all_points, subset = row["lo_replay"]
+    assert [x["lo"] for x in row["lo_replay"]] == lo
+    # the tracker's own setting, replayed with its seed, lands on the run's poses exactly,
+    # and so does a RANSAC subset at least as large as every problem
+    for x in (same, all_points):
+        assert x["rotation_diff_deg_max"] < 1e-4 and x["translation_diff_mm_mean"] < 1e-9
+    assert all(x["cpu_ms_median"] > 0 for x in (same, inner, none, subset))
+    assert subset["rotation_diff_deg_mean"] is not None
     assert "3 PnP problems replayed" in capsys.readouterr().out
     with pytest.raises(SystemExit) as e:
         _load("profile_pose").main([*argv, "--lo", "newton:3"])
+    assert e.value.code == 2
+    with pytest.raises(SystemExit) as e:
+        _load("profile_pose").main([*argv, "--lo", "sigma:3:x"])
     assert e.value.code == 2
 
 

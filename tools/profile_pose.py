@@ -12,7 +12,8 @@ Markdown table and writes JSON.
 ``--lo METHOD:ITERATIONS ...`` also replays every PnP problem of the run (the tracker's
 own calls, captured) with each of those local optimisations (``geometry.pnp_pose``'s
 ``lo_method`` and ``lo_iterations``, the tracker's ``pnp_lo_method`` and
-``pnp_lo_iterations``), three times each, and reports its CPU ms per call and how far its
+``pnp_lo_iterations``; an optional third field is ``max_points``, the tracker's
+``pnp_max_points``: RANSAC on that many evenly spaced matches), three times each, and reports its CPU ms per call and how far its
 pose lies from the tracker's (rotation degrees, translation mm):
 
     python tools/profile_pose.py ../shared/data/scared_d9_640 --features orb \\
@@ -32,31 +33,32 @@ from pathlib import Path
 import numpy as np
 
 
-def parse_lo(spec: str) -> tuple[str, int]:
-    """'inner:3' -> ('inner', 3)."""
+def parse_lo(spec: str) -> tuple[str, int, int]:
+    """'inner:3' -> ('inner', 3, 0); 'sigma:10:400' -> ('sigma', 10, 400)."""
     from ride_vo.geometry import LO_METHODS
 
-    method, sep, iters = spec.partition(":")
-    if not sep or method not in LO_METHODS or not iters.isdigit():
+    method, *rest = spec.split(":")
+    if method not in LO_METHODS or len(rest) not in (1, 2) or not all(x.isdigit() for x in rest):
         raise argparse.ArgumentTypeError(
-            f"{spec!r}: expected METHOD:ITERATIONS, METHOD one of {', '.join(LO_METHODS)}"
+            f"{spec!r}: expected METHOD:ITERATIONS[:MAX_POINTS], METHOD one of "
+            f"{', '.join(LO_METHODS)}"
         )
-    return method, int(iters)
+    return method, int(rest[0]), int(rest[1]) if len(rest) == 2 else 0
 
 
 REPLAY_ROUNDS = 3  # calls per problem and setting in --lo, timed together
 
 
-def replay(problems: list[tuple], lo: list[tuple[str, int]]) -> list[dict]:
-    """Each captured ``pnp_pose`` call again with each (method, iterations): CPU ms per call
-    and the pose's distance to the captured call's own result."""
+def replay(problems: list[tuple], lo: list[tuple[str, int, int]]) -> list[dict]:
+    """Each captured ``pnp_pose`` call again with each (method, iterations, max points):
+    CPU ms per call and the pose's distance to the captured call's own result."""
     from ride_vo import geometry as geo
 
     out = []
-    for method, iters in lo:
+    for method, iters, max_points in lo:
         ms, rot, trans = [], [], []
         for args, kwargs, ref in problems:
-            kw = {**kwargs, "lo_method": method, "lo_iterations": iters}
+            kw = {**kwargs, "lo_method": method, "lo_iterations": iters, "max_points": max_points}
             t = time.thread_time()
             for _ in range(REPLAY_ROUNDS):
                 res = geo.pnp_pose(*args, **kw)
@@ -66,7 +68,7 @@ def replay(problems: list[tuple], lo: list[tuple[str, int]]) -> list[dict]:
                 rot.append(geo.rotation_angle_deg(D[:3, :3]))
                 trans.append(float(np.linalg.norm(D[:3, 3])))
         out.append({
-            "lo": f"{method}:{iters}",
+            "lo": f"{method}:{iters}" + (f":{max_points}" if max_points else ""),
             "cpu_ms_median": float(np.median(ms)) if ms else None,
             "rotation_diff_deg_mean": float(np.mean(rot)) if rot else None,
             "rotation_diff_deg_max": float(np.max(rot)) if rot else None,
@@ -142,8 +144,9 @@ def main(argv: list[str] | None = None) -> int:
         nargs="+",
         type=parse_lo,
         default=None,
-        metavar="METHOD:ITERATIONS",
-        help="also replay the run's PnP problems with these local optimisations (sigma:10 ...)",
+        metavar="METHOD:ITERATIONS[:MAX_POINTS]",
+        help="also replay the run's PnP problems with these local optimisations and RANSAC "
+        "subsets (sigma:10 sigma:10:400 ...)",
     )
     args = p.parse_args(argv)
     if not Path(args.sequence).exists():

@@ -56,6 +56,9 @@ class TrackerConfig:
     # (MAGSAC++'s sigma consensus) | inner (LO-RANSAC's inner least squares) | gc (graph cut)
     pnp_lo_iterations: int = 10
     pnp_lo_method: str = "sigma"
+    # PnP's RANSAC on at most this many 3D matches, evenly spaced (0: all); the inliers and
+    # the refinement use all of them
+    pnp_max_points: int = 0
     # a PnP that fails within pnp_max_iters is tried once more with this many iterations
     # (0: no retry). SCARED d9 frame 98 against the keyframe at frame 92 (a third of the frame
     # rate, ride-t at full size) has 60 PnP inliers of 572: 1,000 iterations missed them for
@@ -163,6 +166,7 @@ AT_LEAST_1 = (
 )  # fmt: skip
 AT_LEAST_0 = (
     "max_keypoints", "nms_radius", "guided_cell_px", "pnp_lo_iterations", "pnp_retry_iters",
+    "pnp_max_points",
     "ransac_seed", "recover_keyframes", "prefetch_frames", "onnx_threads", "ba_relative_error_tol",
     "check_max_rotation_deg", "kf_max_rotation_deg", "kf_max_translation_ratio",
 )  # fmt: skip
@@ -201,6 +205,8 @@ def setting_problems(cfg: TrackerConfig) -> list[tuple[str, str]]:
             out.append((f.name, f"{v!r} is too large (at most {INT_MAX})"))
     if 0 < cfg.guided_cell_px < 1:  # cells below a pixel: every keypoint its own cell
         out.append(("guided_cell_px", f"{cfg.guided_cell_px!r} must be 0 (off) or at least 1 px"))
+    if 0 < cfg.pnp_max_points < 6:  # PnP's RANSAC needs six correspondences
+        out.append(("pnp_max_points", f"{cfg.pnp_max_points!r} must be 0 (all) or at least 6"))
     if not MIN_SGBM_SCALE <= cfg.sgbm_scale <= 1:
         out.append(("sgbm_scale", f"{cfg.sgbm_scale!r} must be in [{MIN_SGBM_SCALE}, 1]"))
     if not 0 < cfg.ransac_confidence < 1:

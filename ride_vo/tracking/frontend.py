@@ -155,6 +155,7 @@ class FrontEnd:
                 seed=cfg.ransac_seed,
                 lo_iterations=cfg.pnp_lo_iterations,
                 lo_method=cfg.pnp_lo_method,
+                max_points=cfg.pnp_max_points,
             )
             if pnp.ok and pnp.n_inliers >= cfg.min_inliers:
                 break
