@@ -80,7 +80,7 @@ class TrackerConfig:
     sgbm_scale: float = 1.0
     # keyframes and tracking loss
     kf_inlier_ratio: float = (
-        0.75  # ORB-SLAM's stereo rule (0.5 measured: fewer keyframes, mixed ATE)
+        0.75  # ORB-SLAM's stereo rule (0.6 and 0.5 measured: fewer keyframes, higher ATE)
     )
     kf_max_rotation_deg: float = 10.0
     kf_max_translation_ratio: float = 0.08  # translation / median keyframe depth
