@@ -270,7 +270,8 @@ def even_subset(n: int, max_points: int) -> np.ndarray:
     is 0 or at least ``n``)."""
     if max_points <= 0 or n <= max_points:
         return np.arange(n)
-    return np.unique(np.linspace(0, n - 1, max_points).round().astype(np.int64))
+    # steps of (n - 1) / (max_points - 1) > 1: the rounded indices are distinct
+    return np.linspace(0, n - 1, max_points).round().astype(np.int64)
 
 
 def pnp_pose(
@@ -310,8 +311,8 @@ def pnp_pose(
         return fail
     if not ok or inl is None or len(inl) < 6:
         return fail
-    mask = np.zeros(n, bool)
     if len(sub) == n:
+        mask = np.zeros(n, bool)
         mask[np.asarray(inl).reshape(-1)] = True
     else:
         mask = reprojection_errors(K, pose_from_rvec_tvec(rvec, tvec), X, p) < threshold_px
