@@ -80,9 +80,21 @@ EXIT_INTERNAL = 1  # an exception no check foresaw: a bug to report
 
 
 def _on_sigterm(signum, frame) -> None:
-    # A second SIGTERM must not cut short the final writes of the first.
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    # A second SIGTERM (or Ctrl-C) must not cut short the final writes of the first.
+    _ignore_signals()
     raise Terminated()
+
+
+def _on_sigint(signum, frame) -> None:
+    # Ctrl-C pressed again while the first one's outputs are written (summary.json, run.rrd)
+    # would leave them half done: from the first one on, further signals are ignored.
+    _ignore_signals()
+    raise KeyboardInterrupt()
+
+
+def _ignore_signals() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
 def _not_available(name: str, issue: str):
@@ -94,22 +106,46 @@ def _not_available(name: str, issue: str):
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    # ride-vo's own messages from INFO up; other libraries' only from WARNING up (their INFO
-    # lines, e.g. numexpr's thread count when the recording's imports load it, would land
-    # in the middle of the progress bar); --verbose: everything from DEBUG up
-    logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.WARNING,
-        format="%(levelname)s %(name)s: %(message)s",
-    )
-    logging.getLogger("ride_vo").setLevel(logging.DEBUG if args.verbose else logging.INFO)
-    if args.command is None:
-        parser.print_help()
-        return 2
+    # the handlers go in first: Ctrl-C while the parser imports the commands' modules is an
+    # interruption like any other, not a traceback
     previous = None
     if threading.current_thread() is threading.main_thread():
-        previous = signal.signal(signal.SIGTERM, _on_sigterm)
+        previous = (
+            signal.signal(signal.SIGINT, _on_sigint),
+            signal.signal(signal.SIGTERM, _on_sigterm),
+        )
+    command = ""
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        command = f" {args.command}" if args.command else ""
+        # ride-vo's own messages from INFO up; other libraries' only from WARNING up (their
+        # INFO lines, e.g. numexpr's thread count when the recording's imports load it,
+        # would land in the middle of the progress bar); --verbose: everything from DEBUG up
+        logging.basicConfig(
+            level=logging.DEBUG if args.verbose else logging.WARNING,
+            format="%(levelname)s %(name)s: %(message)s",
+        )
+        logging.getLogger("ride_vo").setLevel(logging.DEBUG if args.verbose else logging.INFO)
+        if args.command is None:
+            parser.print_help()
+            return 2
+        return _run(args)
+    except KeyboardInterrupt as exc:
+        if isinstance(exc, Terminated):
+            print(f"ride-vo{command}: terminated (SIGTERM)", file=sys.stderr)
+            return EXIT_TERMINATED
+        print(f"ride-vo{command}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous[0])
+            signal.signal(signal.SIGTERM, previous[1])
+
+
+def _run(args: argparse.Namespace) -> int:
+    """One sub-command, its errors turned into one line and an exit code (interruptions
+    pass through to :func:`main`)."""
     try:
         return int(args._main(args) or 0)
     except RideVOError as exc:
@@ -120,12 +156,6 @@ def main(argv: list[str] | None = None) -> int:
         where = f"{exc.filename}: " if exc.filename else ""
         print(f"ride-vo {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt as exc:
-        if isinstance(exc, Terminated):
-            print(f"ride-vo {args.command}: terminated (SIGTERM)", file=sys.stderr)
-            return EXIT_TERMINATED
-        print(f"ride-vo {args.command}: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
     except Exception as exc:  # a bug, not the user's input: one line, the traceback with -v
         if args.verbose:
             traceback.print_exc()
@@ -135,9 +165,6 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return EXIT_INTERNAL
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

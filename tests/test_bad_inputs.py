@@ -89,6 +89,7 @@ class Case:
     outputs: str  # none | finished | failed | interrupted
     out: str = "out"  # the -o argument, relative to the case folder
     signal: int | None = None  # sent once the run has written its first summary
+    again: bool = False  # then Ctrl-C 0.01-0.2 s later, while the outputs are being finished
     skipped: int = 0  # frames recorded as skipped
     lost: int = 0  # frames recorded as lost
 
@@ -222,6 +223,17 @@ CASES: dict[str, Case] = {
     "SIGTERM mid-run": Case(
         _long, 143, ("ride-vo run: terminated (SIGTERM)",), "interrupted", signal=signal.SIGTERM
     ),
+    "SIGINT twice": Case(
+        _long, 130, ("ride-vo run: interrupted",), "interrupted", signal=signal.SIGINT, again=True
+    ),
+    "SIGTERM, then SIGINT": Case(
+        _long,
+        143,
+        ("ride-vo run: terminated (SIGTERM)",),
+        "interrupted",
+        signal=signal.SIGTERM,
+        again=True,
+    ),
 }
 
 
@@ -240,13 +252,18 @@ def _start(argv: list[str], cwd: Path) -> subprocess.Popen:
     )
 
 
-def _signal_when_running(proc: subprocess.Popen, summary: Path, sig: int) -> None:
+def _signal_when_running(proc: subprocess.Popen, summary: Path, sig: int, again: bool) -> None:
     deadline = time.monotonic() + 180
     while not summary.is_file():
         assert proc.poll() is None, f"the run ended (rc {proc.returncode}) before it was signalled"
         assert time.monotonic() < deadline, "the run wrote no summary within 180 s"
         time.sleep(0.05)
     proc.send_signal(sig)
+    if again:  # impatient Ctrl-Cs must not cut the final writes short
+        for gap in (0.01, 0.04, 0.05, 0.1):
+            time.sleep(gap)
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
 
 
 @pytest.mark.parametrize("name", list(CASES))
@@ -260,7 +277,7 @@ def test_bad_input_is_one_clear_line_and_valid_outputs(name, base, tmp_path) -> 
     argv = ["run", str(seq), "-o", str(out), "--features", "orb", "-q"]
     proc = _start(argv, tmp_path)
     if case.signal is not None:
-        _signal_when_running(proc, out / "summary.json", case.signal)
+        _signal_when_running(proc, out / "summary.json", case.signal, case.again)
     try:
         stdout, stderr = proc.communicate(timeout=180)
     finally:

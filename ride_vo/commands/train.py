@@ -445,6 +445,9 @@ def main(args: argparse.Namespace) -> int:
     import signal
 
     def _term(signum, frame):  # `kill PID`: stop like Ctrl-C, saving last.pt first
+        # a second signal must not cut that save short
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         raise KeyboardInterrupt
 
     previous = signal.signal(signal.SIGTERM, _term)
