@@ -212,3 +212,38 @@ def test_scared_d9_yaml_and_json_agree(scared_d9: Path):
     assert_same(a, b, atol=1e-4)  # the YAML stores float32
     assert b.image_size == (640, 512) and a.image_size == (0, 0)
     assert a.baseline_mm == pytest.approx(4.13, abs=0.01)
+
+
+SAMPLE_YAML = (
+    Path(__file__).resolve().parents[1] / "sequences/synth_gentle/endoscope_calibration.yaml"
+)
+
+
+def _entry_data(text: str, key: str, data: str, rows: int | None = None) -> str:
+    """The sample's YAML with ``key``'s opencv-matrix ``data`` (and ``cols``) replaced."""
+    head, rest = text.split(f"{key}: !!opencv-matrix", 1)
+    block, tail = rest.split("data:", 1)
+    if rows is not None:
+        block = block.replace("cols: 5", f"cols: {rows}").replace("cols: 1", f"cols: {rows}")
+    return f"{head}{key}: !!opencv-matrix{block}data: {data}\n" + tail.split("\n", 1)[1]
+
+
+@pytest.mark.parametrize(
+    "key, data, cols, message",
+    [
+        ("T", "[ .nan, 0., 0. ]", None, "'T' has a NaN or infinite value"),
+        ("T", "[ .inf, 0., 0. ]", None, "'T' has a NaN or infinite value"),
+        ("D1", "[ .nan, 0., 0., 0., 0. ]", None, "'left distortion' has a NaN or infinite"),
+        ("D1", "[ 0., 0. ]", 2, "'left distortion' has 2 coefficients"),
+        ("M1", "[ 512., 0., 319.5, 0., 512., 255.5 ]", None, "'M1' is malformed"),
+        ("D1", "[ 0., 0. ]", None, "'D1' is malformed"),
+        ("T", "[ abc, 0., 0. ]", None, "'T' is malformed"),
+    ],
+)
+def test_bad_filestorage_entry_is_named(tmp_path, key, data, cols, message):
+    p = tmp_path / "endoscope_calibration.yaml"
+    p.write_text(_entry_data(SAMPLE_YAML.read_text(), key, data, cols))
+    with pytest.raises(InputError, match=message) as exc:
+        read_calibration(p)
+    assert str(p) in str(exc.value) and "\n" not in str(exc.value)
+    assert "OpenCV" not in str(exc.value) and "Assertion" not in str(exc.value)

@@ -81,10 +81,12 @@ def _as_D(value: Any, path: Path, key: str) -> np.ndarray:
         D = np.asarray(value, dtype=np.float64).ravel()
     except (ValueError, TypeError):
         raise InputError(f"calibration {path}: {key!r} is not a list of numbers") from None
-    if D.size not in (0, 4, 5, 8, 12, 14) or not np.all(np.isfinite(D)):
+    if D.size not in (0, 4, 5, 8, 12, 14):
         raise InputError(
             f"calibration {path}: {key!r} has {D.size} coefficients (want 4/5/8/12/14)"
         )
+    if not np.all(np.isfinite(D)):
+        raise InputError(f"calibration {path}: {key!r} has a NaN or infinite coefficient")
     return D if D.size else np.zeros(5)
 
 
@@ -109,8 +111,10 @@ def _as_T(value: Any, path: Path, scale: float) -> np.ndarray:
         T = np.asarray(value, dtype=np.float64).ravel() * scale
     except (ValueError, TypeError):
         raise InputError(f"calibration {path}: 'T' is not numeric") from None
-    if T.size != 3 or not np.all(np.isfinite(T)):
+    if T.size != 3:
         raise InputError(f"calibration {path}: 'T' needs 3 values, found {T.size}")
+    if not np.all(np.isfinite(T)):
+        raise InputError(f"calibration {path}: 'T' has a NaN or infinite value")
     if np.linalg.norm(T) <= 0:
         raise InputError(f"calibration {path}: 'T' is zero (no stereo baseline)")
     return T
@@ -214,6 +218,18 @@ def _cv_error_text(exc: BaseException) -> str:
     return m.group(1).strip() if m else "parse error"
 
 
+def _fs_entry(fs: cv2.FileStorage, key: str, path: Path) -> Any:
+    """:func:`_fs_value`, with a malformed entry (an ``!!opencv-matrix`` whose ``data`` does
+    not fill its ``rows`` x ``cols``, text where numbers belong) named in the error."""
+    try:
+        return _fs_value(fs, key)
+    except cv2.error:
+        raise InputError(
+            f"calibration {path}: {key!r} is malformed (an opencv-matrix needs rows x cols "
+            "numbers in its data)"
+        ) from None
+
+
 def _read_filestorage(path: Path, image_size: tuple[int, int] | None) -> StereoCalibration:
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
@@ -225,18 +241,13 @@ def _read_filestorage(path: Path, image_size: tuple[int, int] | None) -> StereoC
     try:
         if not fs.isOpened():
             raise InputError(f"calibration {path}: cannot open as OpenCV FileStorage")
-        try:
-            vals = {k: _fs_value(fs, k) for k in ("M1", "D1", "M2", "D2", "R", "T")}
-            w, h = _fs_value(fs, "image_width"), _fs_value(fs, "image_height")
-            size_val = [w, h] if w is not None and h is not None else None
-            if size_val is None:
-                size_val = _fs_value(fs, "image_size")
-            if size_val is None:
-                size_val = _fs_value(fs, "imageSize")
-        except cv2.error as exc:
-            raise InputError(
-                f"calibration {path}: malformed entry ({str(exc).strip()[:120]})"
-            ) from None
+        vals = {k: _fs_entry(fs, k, path) for k in ("M1", "D1", "M2", "D2", "R", "T")}
+        w, h = _fs_entry(fs, "image_width", path), _fs_entry(fs, "image_height", path)
+        size_val = [w, h] if w is not None and h is not None else None
+        if size_val is None:
+            size_val = _fs_entry(fs, "image_size", path)
+        if size_val is None:
+            size_val = _fs_entry(fs, "imageSize", path)
     finally:
         fs.release()
     if vals["M1"] is None:
