@@ -7,6 +7,7 @@ import json
 from tracker_scene import make_sequence
 
 from ride_vo.cli import main
+from ride_vo.tracking.config import TrackerConfig
 
 
 def test_run_cli_tracks_and_reports(tmp_path, capsys):
@@ -45,6 +46,12 @@ def test_run_cli_quiet_and_config(tmp_path, capsys):
         ("ba_iterations", "--set 'ba_iterations': expected KEY=VALUE"),
         ("record_every=0", "record_every 0 must be at least 1"),
         ("no_such=1", "unknown key(s) no_such"),
+        # refused with ORB as well, though only learned features use them
+        ("alignment=bogus", "alignment 'bogus': choose from auto, argmax, continuous, peak"),
+        ("precision=fp16", "precision 'fp16': choose from auto, fp32, int8"),
+        ("device=tpu", "device 'tpu': choose from auto, cpu, cuda"),
+        # near INT_MAX OpenCV's detectors fail with std::bad_alloc on every frame
+        ("max_keypoints=2147483647", "max_keypoints 2147483647 is more than 1,000,000"),
     ]:
         assert main([*argv, "--set", bad]) == 2
         err = capsys.readouterr().err
@@ -70,3 +77,27 @@ def test_run_cli_bad_input_is_one_line_error(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and "max_keypoints must be int, not 'lots'" in err and "Traceback" not in err
     assert not (tmp_path / "o3").exists()
+    # YAML reads `1: 2` as an int key; a folder given as the config
+    yml = tmp_path / "bad.yaml"
+    yml.write_text("1: 2\n")
+    for config, why in [
+        (yml, "setting names must be text, not 1"),
+        (tmp_path, "a folder, not a config file"),
+    ]:
+        rc = main(["run", str(root), "--config", str(config), "-o", str(tmp_path / "o4")])
+        err = capsys.readouterr().err
+        assert rc == 2 and why in err and "Traceback" not in err, err
+    # the choices accept any case, as the extractors resolve them
+    assert TrackerConfig.from_dict({"alignment": "PEAK", "device": "CPU"}).alignment == "PEAK"
+
+
+def test_config_choices_mirror_the_modules_that_resolve_them():
+    from ride_vo.features.ride import ALIGNMENTS
+    from ride_vo.geometry import LO_METHODS
+    from ride_vo.tracking.config import CHOICES
+    from ride_vo.tracking.extraction import DEVICES, PRECISIONS
+
+    assert set(CHOICES["pnp_lo_method"]) == set(LO_METHODS)
+    assert CHOICES["alignment"] == ("auto", *ALIGNMENTS)
+    assert set(CHOICES["precision"]) == set(PRECISIONS)
+    assert CHOICES["device"] == DEVICES

@@ -135,6 +135,11 @@ class TrackerConfig:
         wrong type are an InputError (an int is taken where a float is expected)."""
         base = base or cls()
         names = {f.name for f in fields(cls)}
+        not_names = [k for k in d if not isinstance(k, str)]
+        if not_names:  # YAML reads `1: 2` as an int key
+            raise InputError(
+                f"tracker config: setting names must be text, not {', '.join(map(repr, not_names))}"
+            )
         unknown = sorted(set(d) - names)
         if unknown:
             raise InputError(f"tracker config: unknown key(s) {', '.join(unknown)}")
@@ -151,14 +156,22 @@ class TrackerConfig:
             raise InputError("tracker config: " + "; ".join(bad))
 
 
-# settings with a fixed set of values (the others with choices are checked where the
-# features, alignment, precision and device are resolved)
+# settings with a fixed set of values, checked with every feature type (alignment and
+# precision matter to learned features only, but a typo is refused with ORB as well);
+# ``features`` is checked where it is resolved (the models present decide)
 CHOICES: dict[str, tuple[str, ...]] = {
     "matcher": ("auto", "mnn", "ratio", "dual_softmax"),
     "depth": ("auto", "dataset", "sgbm", "sparse"),
     "sgbm_lr_check": ("internal", "mirror"),
-    "pnp_lo_method": ("sigma", "inner", "gc"),  # geometry.LO_METHODS (config needs no cv2)
+    # these mirror geometry.LO_METHODS, features.ride.ALIGNMENTS / PRECISIONS and
+    # extraction.DEVICES, so that the config needs neither cv2 nor onnxruntime (a test
+    # keeps them equal)
+    "pnp_lo_method": ("sigma", "inner", "gc"),
+    "alignment": ("auto", "argmax", "continuous", "peak"),
+    "precision": ("auto", "fp32", "int8"),
+    "device": ("auto", "cpu", "cuda"),
 }
+CASELESS = ("alignment", "precision", "device")
 AT_LEAST_1 = (
     "ransac_max_iters", "pnp_max_iters", "kf_max_frames", "min_inliers",
     "min_keyframe_points", "window_keyframes", "ba_iterations", "ba_max_landmarks",
@@ -180,13 +193,19 @@ MAX_THREADS_PER_CORE = 8  # onnx_threads, and train's --threads
 # OpenCV tried to allocate 2^64 bytes)
 MIN_SGBM_SCALE = 0.125
 INT_MAX = 2**31 - 1  # the integer settings reach OpenCV and onnxruntime as C ints
+# keypoints per image: more than a 4K frame's pixels / 8; near INT_MAX OpenCV's detectors
+# fail with std::bad_alloc on every frame
+MAX_KEYPOINTS = 1_000_000
 
 
 def setting_problems(cfg: TrackerConfig) -> list[tuple[str, str]]:
     """(setting, why) for each value of ``cfg`` outside its range or choices."""
     out: list[tuple[str, str]] = []
     for k, choices in CHOICES.items():
-        if getattr(cfg, k) not in choices:
+        v = getattr(cfg, k)
+        if k in CASELESS and isinstance(v, str):  # where they are resolved, case is ignored
+            v = v.lower() or "auto"
+        if v not in choices:
             out.append((k, f"{getattr(cfg, k)!r}: choose from {', '.join(choices)}"))
     for names, ok, rule in (
         (AT_LEAST_1, lambda v: v >= 1, "must be at least 1"),
@@ -203,6 +222,8 @@ def setting_problems(cfg: TrackerConfig) -> list[tuple[str, str]]:
             out.append((f.name, f"{v!r} must be a finite number"))
         if isinstance(v, int) and not isinstance(v, bool) and abs(v) > INT_MAX:
             out.append((f.name, f"{v!r} is too large (at most {INT_MAX})"))
+    if cfg.max_keypoints > MAX_KEYPOINTS:
+        out.append(("max_keypoints", f"{cfg.max_keypoints!r} is more than {MAX_KEYPOINTS:,}"))
     if 0 < cfg.guided_cell_px < 1:  # cells below a pixel: every keypoint its own cell
         out.append(("guided_cell_px", f"{cfg.guided_cell_px!r} must be 0 (off) or at least 1 px"))
     if 0 < cfg.pnp_max_points < 6:  # PnP's RANSAC needs six correspondences
@@ -275,6 +296,8 @@ def preset(name: str) -> TrackerConfig:
 def load_config(path: str | Path) -> TrackerConfig:
     """A JSON or YAML file of TrackerConfig keys; ``preset: NAME`` picks the base."""
     p = Path(path)
+    if p.is_dir():
+        raise InputError(f"{p}: a folder, not a config file (JSON or YAML)")
     if not p.is_file():
         raise InputError(f"{p}: config file not found")
     text = read_text(p, "config file")
