@@ -509,6 +509,9 @@ def _train_error(capsys, *words) -> str:
         (["--checkpoint-minutes", "nan"], "--checkpoint-minutes"),
         (["--distill-weight", "nan"], "--distill-weight"),
         (["--max-side", "-3"], "--max-side"),
+        (["--video-step", "0"], "--video-step"),
+        # the views would be mostly padding (and 100,000 px crops exhaust memory)
+        (["--crop-size", "100000"], "--crop-size"),
         (["--device", "foo"], "--device"),
         (["--device", "meta"], "--device"),
     ],
@@ -535,6 +538,16 @@ def test_cli_train_cuda_where_there_is_none_is_not_available(train_cli, capsys, 
     for device in ("cuda", "cuda:1"):
         assert main_cli([*common, "--device", device]) == 3
         _train_error(capsys, f"--device {device}", "CUDA is not available")
+    assert not out.exists()
+
+
+def test_cli_train_refuses_a_teacher_of_another_layout(train_cli, capsys):
+    """ride-t cannot teach ride-tiny (other descriptor fields): refused before the data
+    loads, not at the first step."""
+    common, out = train_cli
+    teacher = Path(__file__).resolve().parents[1] / "model" / "ride-t.pt"
+    assert main_cli([*common, "--teacher", str(teacher)]) == 2
+    _train_error(capsys, "--teacher", "cannot teach ride-tiny")
     assert not out.exists()
 
 

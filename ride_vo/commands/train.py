@@ -213,6 +213,7 @@ def check_arguments(args: argparse.Namespace) -> None:
         ("--schedule-cycle", args.schedule_cycle, 0),  # 0: no warm restarts
         ("--snapshot-every", args.snapshot_every, 0),  # 0: never
         ("--max-side", args.max_side, 0),  # 0: no resize
+        ("--video-step", args.video_step, 1),
     ):
         if value < low:
             raise InputError(f"train: {flag} {value}: must be at least {low}")
@@ -288,6 +289,20 @@ def check_device(text: str | None) -> None:
         raise InputError(f"train: --device {text}: this machine has CUDA devices 0-{n - 1} only")
 
 
+def distill_mismatch(teacher, student) -> str | None:
+    """Why a teacher network (its ``NetworkConfig``) cannot teach ``student``, or None:
+    distillation compares their score maps and descriptor fields pixel by pixel, so the
+    border (map size) and the descriptor layout (fields x group order) must agree."""
+    t = (teacher.border, teacher.desc_fields, teacher.group_order, teacher.equivariant)
+    s = (student.border, student.desc_fields, student.group_order, student.equivariant)
+    if t == s:
+        return None
+    return (
+        f"{teacher.name} cannot teach {student.name}: border / descriptor fields / group "
+        f"order / equivariant {t} against {s} (distillation compares their maps pixel by pixel)"
+    )
+
+
 def read_state(path: Path, flag: str) -> dict:
     """The checkpoint at ``path`` (for option ``flag``), its network configuration
     checked: InputError naming both when the file is not a ride-vo checkpoint."""
@@ -350,6 +365,12 @@ def main(args: argparse.Namespace) -> int:
                 f"train: {out / 'last.pt'} holds {ck_cfg.name}, not --config {cfg.name}"
             )
         cfg = ck_cfg
+    if args.teacher:  # checked here, not at the first step after the data has loaded
+        teacher_problem = distill_mismatch(
+            get_config(read_state(Path(args.teacher), "--teacher")["config"]), cfg
+        )
+        if teacher_problem:
+            raise InputError(f"train: --teacher {args.teacher}: {teacher_problem}")
 
     from ride_vo.ride.train.data import Preprocess, load_source, parse_source, split_holdout
     from ride_vo.ride.train.trainer import TrainConfig, Trainer
@@ -363,6 +384,12 @@ def main(args: argparse.Namespace) -> int:
         val_src.append(va)
         described.append(f"{spec}: {len(tr)} train + {len(va)} validation frames, box {src.box}")
         log.info("data %s", described[-1])
+    largest = max((max(f.shape[:2]) for src in train_src for f in src.frames), default=0)
+    if largest and args.crop_size > largest:  # the views would be mostly padding
+        raise InputError(
+            f"train: --crop-size {args.crop_size} is larger than every training image (the "
+            f"largest side is {largest} px after --max-side)"
+        )
     tc = TrainConfig(
         model=cfg.name if get_config(cfg.name) == cfg else cfg.to_dict(),
         iterations=args.iterations,
