@@ -101,3 +101,11 @@ def test_config_choices_mirror_the_modules_that_resolve_them():
     assert CHOICES["alignment"] == ("auto", *ALIGNMENTS)
     assert set(CHOICES["precision"]) == set(PRECISIONS)
     assert CHOICES["device"] == DEVICES
+
+
+def test_set_values_are_json_then_numbers_then_text():
+    from ride_vo.tracking.config import parse_settings
+
+    got = parse_settings(["ratio=.5", "ba_iterations=+3", "x=5.", "m=ratio", "r=false", "n=nan"])
+    assert got == {"ratio": 0.5, "ba_iterations": 3, "x": 5.0, "m": "ratio", "r": False, "n": "nan"}
+    assert TrackerConfig.from_dict({"ratio": got["ratio"]}).ratio == 0.5

@@ -324,7 +324,8 @@ def load_config(path: str | Path) -> TrackerConfig:
 
 def parse_settings(items: list[str], flag: str = "--set") -> dict[str, Any]:
     """``KEY=VALUE`` strings -> TrackerConfig overrides, VALUE read as JSON, else as a
-    string (``matcher=ratio``, ``ba_iterations=20``, ``record=false``)."""
+    number where Python reads one that JSON does not (``.5``, ``5.``, ``1e3``), else as a
+    string (``matcher=ratio``, ``ba_iterations=20``, ``record=false``, ``ratio=.5``)."""
     import json
 
     out: dict[str, Any] = {}
@@ -335,8 +336,20 @@ def parse_settings(items: list[str], flag: str = "--set") -> dict[str, Any]:
         try:
             out[key.strip()] = json.loads(value)
         except json.JSONDecodeError:
-            out[key.strip()] = value
+            out[key.strip()] = _number(value)
     return out
+
+
+def _number(text: str) -> Any:
+    """``text`` as an int (``+2``) or a finite float (``.5``, ``5.``) when it spells one,
+    else ``text`` itself (``nan`` and ``inf`` stay text, which the type check names)."""
+    for kind in (int, float):
+        try:
+            v = kind(text)
+        except ValueError:
+            continue
+        return v if math.isfinite(v) else text
+    return text
 
 
 def parse_frames(spec: str | None, n: int) -> range:
