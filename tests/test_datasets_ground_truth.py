@@ -72,6 +72,27 @@ def test_bad_files(tmp_path):
     (tmp_path / "f.txt").write_text("0 1 2 3\n")
     with pytest.raises(InputError, match="f.txt:1: TUM rows need 8 columns"):
         read_ground_truth(tmp_path / "f.txt")
+    with pytest.raises(InputError, match="a folder, not a TUM trajectory file"):
+        read_ground_truth(tmp_path)
+    write_tum(tmp_path / "z.txt", np.zeros(3), poses(3))  # every row at time 0
+    with pytest.raises(InputError, match=r"1 timestamps repeat \(e.g. 0 s in 3 rows\)"):
+        read_ground_truth(tmp_path / "z.txt")
+
+
+def test_mm_file_read_as_metres_is_warned_about(tmp_path, caplog):
+    far = poses(3) * 0
+    far[:] = np.eye(4)
+    far[:, 0, 3] = [0.0, 60_000.0, 120_000.0]  # 120 mm, written as "120" in a file read in m
+    write_tum(tmp_path / "g.txt", np.arange(3) * 0.1, far)
+    with caplog.at_level("WARNING", logger="ride_vo"):
+        read_ground_truth(tmp_path / "g.txt")
+    assert "positions reach 120 m" in caplog.text and "unit: mm" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="ride_vo"):
+        read_ground_truth(tmp_path / "g.txt", unit_mm=True)  # said so: no warning
+        write_tum(tmp_path / "h.txt", np.arange(3) * 0.1, poses(3))
+        read_ground_truth(tmp_path / "h.txt")  # millimetres of motion in metres: plausible
+    assert caplog.text == ""
 
 
 def test_quaternions_are_xyzw_with_w_non_negative_and_round_trip():

@@ -19,6 +19,7 @@ Association to frames:
 
 from __future__ import annotations
 
+import logging
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +28,8 @@ import numpy as np
 
 from ride_vo.datasets.conventions import read_tum
 from ride_vo.errors import InputError
+
+log = logging.getLogger(__name__)
 
 _rule = re.compile(
     r"timestamp\s*=\s*\(\s*frame[_ ]?(?:index|number)\s*([-+])\s*(\d+)\s*\)\s*\*\s*"
@@ -37,6 +40,10 @@ _rule0 = re.compile(
     r"timestamp\s*=\s*frame[_ ]?(?:index|number)\s*\*\s*([0-9]*\.?[0-9]+(?:[eE][-+]?\d+)?)\s*s\b",
     re.IGNORECASE,
 )
+# an endoscope moves centimetres: a file read in metres whose positions reach further was
+# most likely written in mm without saying so (a warning, not an error)
+MAX_PLAUSIBLE_M = 10.0
+
 _unit = re.compile(r"unit\s*[:=]\s*(mm|millimet\w*|m|met\w*)\b", re.IGNORECASE)
 
 
@@ -70,6 +77,8 @@ def read_ground_truth(
     message, the rows' included; without it they say "ground truth"."""
     what = role or "ground truth"
     path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{what} {path}: a folder, not a TUM trajectory file")
     if not path.is_file():
         raise InputError(f"{what} {path}: file not found")
     header = "\n".join(
@@ -91,6 +100,22 @@ def read_ground_truth(
         raise InputError(f"{what} {e}") from None
     if len(stamps) == 0:
         raise InputError(f"{what} {path}: no poses in file")
+    t, counts = np.unique(stamps, return_counts=True)
+    if (counts > 1).any():  # nothing could say which of them belongs to a frame
+        k = int(np.argmax(counts > 1))
+        raise InputError(
+            f"{what} {path}: {int((counts > 1).sum())} timestamps repeat (e.g. {t[k]:g} s in "
+            f"{counts[k]} rows); a TUM file has one pose per time"
+        )
+    reach_m = float(np.abs(poses[:, :3, 3]).max()) / 1000.0
+    if not unit_mm and reach_m > MAX_PLAUSIBLE_M:
+        log.warning(
+            "%s %s: read in metres (no 'unit: mm' in its header, no _mm in its name), its "
+            "positions reach %.0f m; if it is in mm, add '# unit: mm' to its header",
+            what,
+            path,
+            reach_m,
+        )
     gt = GroundTruth(path, stamps, poses, bool(unit_mm))
     m = _rule.search(header)
     if m:
