@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib
 import pkgutil
+from pathlib import Path
 from types import ModuleType
 
 
@@ -23,3 +24,21 @@ def actions() -> dict[str, ModuleType]:
         if all(hasattr(mod, a) for a in ("HELP", "add_arguments", "main")):
             out[info.name.replace("_", "-")] = mod
     return out
+
+
+def check_writable(path: Path, flag: str, action: str) -> None:
+    """InputError unless ``path`` can be written (its folder made if need be): checked
+    before a benchmark starts, not after its first measurement."""
+    from ride_vo.errors import InputError
+
+    probe = path.with_name(path.name + ".probe")
+    try:
+        if path.is_dir():
+            raise IsADirectoryError(21, "is a folder", str(path))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise InputError(
+            f"{action}: {flag} {path}: cannot write there ({e.strerror or e})"
+        ) from None

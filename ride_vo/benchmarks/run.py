@@ -6,6 +6,11 @@ end to end (wall time of the whole run: reading, rectification, features, depth,
 pose, refinement, outputs) with the mean milliseconds per frame of each stage, as a
 Markdown table and JSON. The extraction-only benchmark is ``ride-vo bench extract``.
 
+Every row's features and settings are checked before the first run; the files are rewritten
+after every run, so that a failed or interrupted bench keeps the rows measured (JSON
+``status``: ``complete``, or ``incomplete`` / ``failed`` / ``interrupted`` with fewer rows
+than ``runs_planned``).
+
 Input size is the longest image side given to the extractor (``native``: the sequence's own
 size); keypoints are still returned in full-resolution pixels. The tracker's own default for
 learned features is 320 px (see ``ride_vo.tracker.resolve_features``).
@@ -14,6 +19,7 @@ learned features is 320 px (see ``ride_vo.tracker.resolve_features``).
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import platform
@@ -26,7 +32,7 @@ HELP = "end-to-end tracker frames per second per feature method and input size"
 # same code runs the current tree and a --baseline checkout (whose API it must share:
 # ride_vo.tracker.preset / track, ride_vo.datasets.open_sequence)
 _ONE_RUN = """
-import json, os, sys, tempfile, time
+import json, os, sys, time
 src = os.environ.get("RIDE_VO_BENCH_SOURCE")
 if src:  # that checkout's ride_vo, ahead of an editable install's import hook
     sys.meta_path = [f for f in sys.meta_path if "editable" not in repr(f).lower()]
@@ -35,17 +41,22 @@ import ride_vo
 from ride_vo.datasets import open_sequence
 from ride_vo.tracker import preset, track
 a = json.loads(sys.argv[1])
-seq = open_sequence(a["sequence"], ground_truth=a["ground_truth"])
-cfg = preset(a["preset"])
-cfg.features, cfg.record, cfg.input_size = a["features"], a["record"], a["input_size"]
-for k, v in a["set"].items():
-    if hasattr(cfg, k):
-        setattr(cfg, k, v)
-frames = range(a["start"], min(a["end"], len(seq)))
-with tempfile.TemporaryDirectory(prefix="ride-vo-bench-") as d:
+try:
+    seq = open_sequence(a["sequence"], ground_truth=a["ground_truth"])
+    cfg = preset(a["preset"])
+    cfg.features, cfg.record, cfg.input_size = a["features"], a["record"], a["input_size"]
+    for k, v in a["set"].items():
+        if hasattr(cfg, k):
+            setattr(cfg, k, v)
+    frames = range(a["start"], min(a["end"], len(seq)))
     t0, c0 = time.perf_counter(), time.process_time()
-    res = track(seq, cfg, d, frames=frames)
+    res = track(seq, cfg, a["out"], frames=frames)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+except Exception as e:  # ride_vo's own errors (RideVOError): their message and exit code
+    if not hasattr(e, "exit_code"):
+        raise
+    print("BENCH_ERROR " + json.dumps({"exit_code": e.exit_code, "message": str(e)}))
+    sys.exit(e.exit_code)
 out = {"wall_s": wall, "cpu_s": cpu, "summary": res.summary, "package": ride_vo.__file__}
 print("BENCH_JSON " + json.dumps(out))
 """
@@ -85,6 +96,16 @@ def _frames(text: str) -> tuple[int, int]:
     if end - start < 2 or start < 0:
         raise argparse.ArgumentTypeError(f"--frames {text}: need at least 2 frames")
     return start, end
+
+
+def _repeat(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{v}: must be at least 1 (runs of every row)")
+    return v
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -146,12 +167,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--repeat",
-        type=int,
+        type=_repeat,
         default=1,
         help="run every row this many times, in rounds (default 1): noisy machines",
     )
-    p.add_argument("-o", "--output", default=None, help="JSON output")
-    p.add_argument("--markdown", default=None, help="also write the table as Markdown here")
+    p.add_argument(
+        "-o",
+        "--output",
+        default=None,
+        help="JSON output, rewritten after every run: its status is 'complete' once all runs "
+        "are done ('incomplete', 'interrupted' or 'failed' keep the runs measured so far)",
+    )
+    p.add_argument(
+        "--markdown", default=None, help="also write the table as Markdown here (as often)"
+    )
 
 
 def bench_one(
@@ -169,8 +198,9 @@ def bench_one(
     the current one); returns fps, per-stage ms and what the tracker reported."""
     import subprocess
     import sys
+    import tempfile
 
-    from ride_vo.errors import InputError
+    from ride_vo.errors import InputError, NotAvailableError, NothingTracked
 
     start, end = (0, frames) if isinstance(frames, int) else frames
     arg = {
@@ -188,9 +218,19 @@ def bench_one(
     env.pop("RIDE_VO_BENCH_SOURCE", None)
     if source is not None:
         env["RIDE_VO_BENCH_SOURCE"] = str(Path(source).resolve())
-    p = subprocess.run(
-        [sys.executable, "-c", _ONE_RUN, json.dumps(arg)], capture_output=True, text=True, env=env
-    )
+    # the run's outputs in a folder of this process, removed even when the run is killed
+    with tempfile.TemporaryDirectory(prefix="ride-vo-bench-") as out:
+        p = subprocess.run(
+            [sys.executable, "-c", _ONE_RUN, json.dumps({**arg, "out": out})],
+            capture_output=True,
+            text=True,
+            env=env,
+        )
+    err = next((x for x in p.stdout.splitlines() if x.startswith("BENCH_ERROR ")), None)
+    if err is not None:  # the run's own one-line error, with its exit code
+        e = json.loads(err[len("BENCH_ERROR ") :])
+        cls = {3: NotAvailableError, 4: NothingTracked}.get(e["exit_code"], InputError)
+        raise cls(f"bench run: {features} ({source or 'current'}): {e['message']}")
     line = next((x for x in p.stdout.splitlines() if x.startswith("BENCH_JSON ")), None)
     if p.returncode != 0 or line is None:
         err = (p.stderr.strip().splitlines() or ["no output"])[-1]
@@ -247,11 +287,17 @@ def markdown_table(result: dict) -> str:
 
     m = result["machine"]
     a, b = result["frame_range"]
+    status = result.get("status", "complete")
     lines = [
         f"Sequence {result['sequence']}, frames {a}-{b - 1} (0-based), preset "
         f"{result['preset']}, recording {'on' if result.get('record') else 'off'}; "
         f"{m['cpus']} CPUs, load average {m['loadavg_start'][0]:.1f} at start, "
         f"{m['loadavg_end'][0]:.1f} at end.",
+        *(
+            []
+            if status == "complete"
+            else [f"Status {status}: {len(result['rows'])} of {result['runs_planned']} runs."]
+        ),
         "",
         "| code | features | input size | frames posed | fps (end to end) | CPU ms/frame | "
         "feature ms | back-end ms mean / median | ms/frame: "
@@ -279,28 +325,64 @@ def markdown_table(result: dict) -> str:
     return "\n".join(lines)
 
 
-def _check_writable(path: Path, flag: str) -> None:
-    """InputError unless ``path`` can be written (its folder made if need be)."""
-    from ride_vo.errors import InputError
+def _row_config(preset_name: str, features: str, size: int | None, record: bool, settings: dict):
+    """The tracker settings of one row, built as ``_ONE_RUN`` builds them."""
+    from ride_vo.tracker import preset
 
-    probe = path.with_name(path.name + ".probe")
-    try:
-        if path.is_dir():
-            raise IsADirectoryError(21, "is a folder", str(path))
-        path.parent.mkdir(parents=True, exist_ok=True)
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as e:
-        raise InputError(
-            f"bench run: {flag} {path}: cannot write there ({e.strerror or e})"
-        ) from None
+    cfg = preset(preset_name)
+    cfg.features, cfg.record, cfg.input_size = features, record, 0 if size is None else size
+    for k, v in settings.items():
+        setattr(cfg, k, v)
+    return cfg
+
+
+def check_rows(args: argparse.Namespace, settings: dict, variants: list[dict]) -> None:
+    """Before the first run: every row's settings pass the tracker's checks and its
+    extractor loads (a missing model is a NotAvailableError, exit 3; an unknown name or a
+    bad value an InputError, exit 2), so that no row fails after others were measured."""
+    from ride_vo import features as extractors
+    from ride_vo.errors import RideVOError
+    from ride_vo.tracker import preset
+    from ride_vo.tracking import extraction
+
+    preset(args.preset)  # an unknown --preset, as itself
+    for features in args.features:
+        for size in args.sizes:
+            for extra in variants:
+                where = f"--features {features}" + "".join(
+                    f" --against {k}={json.dumps(v)}" for k, v in extra.items()
+                )
+                try:
+                    cfg = _row_config(
+                        args.preset, features, size, args.record, {**settings, **extra}
+                    )
+                    cfg.check()
+                    name, input_size, _ = extraction.resolve_features(cfg)
+                    opts = extraction.extractor_options(cfg, name, input_size)
+                    extractors.load_extractor(name, **opts)
+                except RideVOError as e:
+                    raise type(e)(f"bench run: {where}: {e}") from None
+
+
+def _write(path: Path, text: str) -> None:
+    """Replace ``path`` in one step: an interrupt in the middle leaves the previous version."""
+    part = path.with_name(path.name + ".partial")
+    part.write_text(text)
+    os.replace(part, path)
 
 
 def main(args: argparse.Namespace) -> int:
+    from ride_vo.benchmarks import check_writable
     from ride_vo.datasets import open_sequence
+    from ride_vo.errors import InputError
+    from ride_vo.tracker import parse_frames
 
-    start, end = args.frames
     seq = open_sequence(args.sequence, ground_truth=args.ground_truth)
+    # the checks of `ride-vo run --frames` (an empty range, negative numbers), END clamped
+    frames = parse_frames("{}:{}".format(*args.frames), len(seq))
+    if len(frames) < 2:
+        raise InputError(f"--frames {frames.start}:{frames.stop}: need at least 2 frames")
+    start, end = frames.start, frames.stop
     from ride_vo.tracking.config import TrackerConfig, parse_settings
 
     settings = parse_settings(args.set, flag="bench run: --set")
@@ -310,10 +392,8 @@ def main(args: argparse.Namespace) -> int:
     TrackerConfig.from_dict({**settings, **against})
     for flag, out in (("-o", args.output), ("--markdown", args.markdown)):
         if out:  # before the runs, not after them: a bench can take many minutes
-            _check_writable(Path(out), flag)
+            check_writable(Path(out), flag, "bench run")
     if args.baseline is not None and not (Path(args.baseline) / "ride_vo").is_dir():
-        from ride_vo.errors import InputError
-
         raise InputError(f"bench run: --baseline {args.baseline}: no ride_vo package there")
     result = {
         "sequence": str(args.sequence),
@@ -334,41 +414,51 @@ def main(args: argparse.Namespace) -> int:
     }
     sources = [None] if args.baseline is None else [args.baseline, None]
     variants = [{}] + ([against] if against else [])
-    for rnd in range(max(1, args.repeat)):
-        for features in args.features:
-            for size in args.sizes:
-                for src in sources:
-                    for extra in variants:
-                        row = bench_one(
-                            seq,
-                            features,
-                            size,
-                            (start, end),
-                            args.preset,
-                            args.record,
-                            {**settings, **extra},
-                            src,
-                            args.ground_truth,
-                        )
-                        row["round"] = rnd
-                        row["against"] = extra
-                        result["rows"].append(row)
-                        print(
-                            f"{_label(row)} {row['features']} @ "
-                            f"{row['input_size'] or 'native'}: {row['fps']:.2f} fps, "
-                            f"{row['cpu_ms_per_frame']:.0f} CPU ms/frame "
-                            f"({row['posed']}/{row['frames']} posed)",
-                            flush=True,
-                        )
-    result["machine"]["loadavg_end"] = list(os.getloadavg())
-    table = markdown_table(result)
-    print(table)
-    if args.output:
-        Path(args.output).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.output).write_text(json.dumps(result, indent=2))
-    if args.markdown:
-        Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.markdown).write_text(table + "\n")
+    check_rows(args, settings, variants)
+    # every row, in rounds: each round runs every features, size, code and settings once
+    plan = list(itertools.product(range(args.repeat), args.features, args.sizes, sources, variants))
+    result["runs_planned"] = len(plan)
+
+    def save(status: str) -> str:
+        """Write the JSON and Markdown as they stand (after every run, not only at the end)."""
+        result["status"] = status
+        result["machine"]["loadavg_end"] = list(os.getloadavg())
+        table = markdown_table(result)
+        if args.output:
+            _write(Path(args.output), json.dumps(result, indent=2))
+        if args.markdown:
+            _write(Path(args.markdown), table + "\n")
+        return table
+
+    try:
+        for rnd, features, size, src, extra in plan:
+            row = bench_one(
+                seq,
+                features,
+                size,
+                (start, end),
+                args.preset,
+                args.record,
+                {**settings, **extra},
+                src,
+                args.ground_truth,
+            )
+            row["round"] = rnd
+            row["against"] = extra
+            result["rows"].append(row)
+            save("incomplete")
+            print(
+                f"{_label(row)} {row['features']} @ {row['input_size'] or 'native'}: "
+                f"{row['fps']:.2f} fps, {row['cpu_ms_per_frame']:.0f} CPU ms/frame "
+                f"({row['posed']}/{row['frames']} posed)",
+                flush=True,
+            )
+    except BaseException as e:  # Ctrl-C, SIGTERM or a failed run: keep the rows measured
+        if not isinstance(e, KeyboardInterrupt):
+            result["error"] = str(e)
+        save("interrupted" if isinstance(e, KeyboardInterrupt) else "failed")
+        raise
+    print(save("complete"))
     empty = [r for r in result["rows"] if r["posed"] == 0]
     if empty:  # a frame rate of a tracker that tracked nothing is not a result
         from ride_vo.errors import NothingTracked
