@@ -26,6 +26,7 @@ def test_bench_extract_tiny_end_to_end(tmp_path, capsys):
     pytest.importorskip("e2cnn")
     pytest.importorskip("onnx")
     frames = _frames(tmp_path / "left", [1, 100, 101, 120])
+    (tmp_path / "none").mkdir()  # a --model-dir without trained models: random weights
     out = tmp_path / "b.json"
     argv = [
         "bench",
@@ -78,6 +79,37 @@ def test_bench_extract_tiny_end_to_end(tmp_path, capsys):
     assert {lt["size"] for lt in res["layout_tail"]} == {"96x96", "64x64"}
     assert all(lt["dense_tail_ms"] > 0 and lt["raw_sparse_ms"] > 0 for lt in res["layout_tail"])
     assert "| ride-tiny | 96x96 | onnxruntime int8 |" in (tmp_path / "b.md").read_text()
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["-o", "{tmp}"], "bench extract: -o {tmp}: cannot write there (is a folder)"),
+        (["--markdown", "{tmp}"], "bench extract: --markdown {tmp}: cannot write there"),
+        (["--model-dir", "{tmp}/nonexist"], "--model-dir {tmp}/nonexist: not a folder"),
+        (["--extras-configs", "bogus"], "--extras-configs 'bogus': bogus not among --configs"),
+        (["--extras-configs", "ride"], "ride not among --configs (ride-tiny)"),
+    ],
+)
+def test_bench_extract_refuses_bad_arguments_before_measuring(
+    argv, message, tmp_path, monkeypatch, capsys
+):
+    from ride_vo.benchmarks import extract
+
+    def no_measurement(*args, **kwargs):
+        pytest.fail("a measurement started before the checks refused the arguments")
+
+    monkeypatch.setattr(extract, "matmul_peak_gflops", no_measurement)
+    frames = _frames(tmp_path / "left", [1, 101])
+    argv = [a.format(tmp=tmp_path) for a in argv]
+    out = ["-o", str(tmp_path / "b.json")] if "-o" not in argv else []
+    rc = cli_main(
+        ["bench", "extract", "--configs", "ride-tiny", "--frames", str(frames), *out, *argv]
+    )
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert message.format(tmp=tmp_path) in err and "Traceback" not in err
+    assert not (tmp_path / "b.json").exists()
 
 
 def test_bench_without_action_lists_actions(capsys):

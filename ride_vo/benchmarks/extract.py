@@ -141,9 +141,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-int8", action="store_true", help="skip int8 quantization")
     p.add_argument(
         "--extras-configs",
-        default="ride-t",
+        default=None,
         help="configs also timed with the dense-output layout and the whole RideExtractor call "
-        "(comma list, 'all' or 'none'; default ride-t)",
+        "(comma list of --configs, 'all' or 'none'; default ride-t when it is among --configs)",
     )
     p.add_argument("--no-classical", action="store_true", help="skip SIFT/ORB")
     p.add_argument(
@@ -469,6 +469,25 @@ def _model_files(cfg_name: str, model_dir: Path, work: Path) -> dict[str, Any]:
     return {"raw": raw, "dense": dense, "plain": plain, **info}
 
 
+def _extras_configs(text: str | None, configs: list[str]) -> set[str]:
+    """The configurations ``--extras-configs`` names (None: ride-t, when benchmarked);
+    InputError for a name that is not among ``configs``."""
+    from ride_vo.errors import InputError
+
+    if text is None:
+        return {"ride-t"} & set(configs)
+    names = [c.strip() for c in text.split(",") if c.strip()]
+    if names in (["all"], ["none"]):
+        return set(configs) if names == ["all"] else set()
+    bad = [c for c in names if c not in configs]
+    if bad or not names:
+        raise InputError(
+            f"--extras-configs {text!r}: {', '.join(bad) or '(none given)'} not among --configs "
+            f"({', '.join(configs)}); name some of those, 'all' or 'none'"
+        )
+    return set(names)
+
+
 def _finish(result: dict, peaks: list[dict]) -> dict:
     """Percent of peak (best matmul of the run so far) on every row, and the targets."""
     best = max(peaks, key=lambda p: p["peak"])
@@ -507,6 +526,12 @@ def run_benchmark(
         raise InputError(
             f"--configs {args.configs!r}: unknown network configuration(s) "
             f"{', '.join(unknown) or '(none given)'}; choose from {', '.join(sorted(CONFIGS))}"
+        )
+    extras_configs = _extras_configs(args.extras_configs, configs)
+    if args.model_dir is not None and not args.model_dir.is_dir():
+        raise InputError(
+            f"--model-dir {args.model_dir}: not a folder (of trained <config>.onnx; leave it out "
+            "for the extractors' own)"
         )
     sizes = args.sizes
     reps = args.reps
@@ -606,10 +631,7 @@ def run_benchmark(
                     f"({calib_n} calibration frames at {args.calib_size[0]}x{args.calib_size[1]})"
                 )
             s_raw = make_session(files["raw"], threads)
-            extras = args.extras_configs in (
-                "all",
-                cfg_name,
-            ) or cfg_name in args.extras_configs.split(",")
+            extras = cfg_name in extras_configs
             s_dense = make_session(files["dense"], threads) if extras else None
             s_int8 = make_session(int8_path, threads) if int8_path else None
             for size in sizes:
@@ -806,12 +828,15 @@ def main(args: argparse.Namespace) -> int:
 
         print(format_config_table(describe_configs()))
         return 0
-    args.output.parent.mkdir(parents=True, exist_ok=True)
+    from ride_vo.benchmarks import check_writable
+
+    for flag, out in (("-o", args.output), ("--markdown", args.markdown)):
+        if out:  # before the first measurement, not at it
+            check_writable(out, flag, "bench extract")
 
     def save(partial: dict) -> None:
         args.output.write_text(json.dumps(partial, indent=2) + "\n")
         if args.markdown:
-            args.markdown.parent.mkdir(parents=True, exist_ok=True)
             args.markdown.write_text(markdown_table(partial) + "\n")
 
     result = run_benchmark(args, save=save)
