@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import pickle
 
 import numpy as np
@@ -83,3 +84,28 @@ def test_no_motion_error_is_the_motion_scale():
     hidden[:5] = 0.0  # missing labels are skipped
     labels = {"000010": ref, "000020": moved, "000030": hidden}
     assert T.no_motion_error(labels, 100) == pytest.approx(0.03)
+
+
+def test_a_generated_sequence_replaces_only_an_earlier_generated_one(tmp_path):
+    folder = tmp_path / "gen"
+    T.write_deforming_sequence(folder, size=(64, 48), n_frames=31)
+    assert (folder / "rgb" / "000030-left.png").is_file()
+    assert json.loads((folder / "synth.json").read_text())["kind"] == "warp"
+    # a new sequence into the same folder replaces the earlier one, nothing mixed
+    T.write_deforming_sequence(folder, size=(64, 48), n_frames=21)
+    names = sorted(p.name for p in (folder / "rgb").iterdir())
+    assert names == [f"{i:06d}-left.png" for i in range(21)]  # frames 21..30 gone
+    assert list(T.read_labels(folder / "labels.pkl")) == ["000010", "000020"]
+    # a user's file in it: refused, kept
+    (folder / "rgb" / "notes.txt").write_text("mine")
+    with pytest.raises(InputError, match=r"holds rgb/notes.txt\); choose a new or empty"):
+        T.write_deforming_sequence(folder, size=(64, 48), n_frames=21)
+    assert (folder / "rgb" / "000020-left.png").is_file()
+    # SuPeR's own layout, without the marker: refused, untouched
+    super_ = tmp_path / "super"
+    (super_ / "rgb").mkdir(parents=True)
+    (super_ / "labels.pkl").write_text("USER")
+    with pytest.raises(InputError, match="has no synth.json"):
+        T.write_deforming_sequence(super_, size=(64, 48), n_frames=21)
+    assert (super_ / "labels.pkl").read_text() == "USER"
+    assert T.check_synthetic_folder(tmp_path / "new") is False

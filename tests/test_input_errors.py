@@ -311,3 +311,80 @@ def test_bench_run_that_posed_no_frame_exits_4_after_writing_its_results(tmp_pat
     assert "1 of 1 runs posed no frame (orb @ native)" in err and "Traceback" not in err
     rows = json.loads(out.read_text())["rows"]  # the measurement is kept
     assert [r["posed"] for r in rows] == [0]
+
+
+def _tree(root) -> dict:
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in root.rglob("*") if p.is_file()}
+
+
+def test_synth_overwrite_never_removes_a_user_stereo_folder(tmp_path, capsys):
+    """A user's stereo folder has synth's file names (left/, right/, the calibration): only
+    synth.json, which synth writes first, tells an earlier synth sequence from it."""
+    user = tmp_path / "user"
+    for side in ("left", "right"):
+        (user / side).mkdir(parents=True)
+        for k in range(2):  # the real data's names, and synth's own
+            (user / side / f"frame_{k + 1:05d}.jpg").write_bytes(PNG_BYTES)
+            (user / side / f"frame_{k:06d}.png").write_bytes(PNG_BYTES)
+    (user / "endoscope_calibration.yaml").write_text("%YAML:1.0\n")
+    before = _tree(user)
+    args = ["synth", str(user), "--frames", "2", "--size", "48x40", "-q"]
+    err = _one_line_error(capsys, main(args), "the folder is not empty; choose a new folder")
+    assert "--overwrite" not in err
+    _one_line_error(capsys, main([*args, "--overwrite"]), "has no synth.json", "not removing it")
+    assert _tree(user) == before
+    # synth's own sequence with a user's file added to it is not synth's alone any more
+    seq = tmp_path / "seq"
+    assert main(["synth", str(seq), "--frames", "2", "--size", "48x40", "-q"]) == 0
+    (seq / "left" / "mine.png").write_bytes(PNG_BYTES)
+    rc = main(["synth", str(seq), "--frames", "2", "--size", "48x40", "-q", "--overwrite"])
+    _one_line_error(capsys, rc, "holds left/mine.png: not removing it")
+    assert (seq / "left" / "mine.png").read_bytes() == PNG_BYTES
+
+
+def test_synth_overwrite_replaces_its_own_scared_keyframe(tmp_path, capsys):
+    out = tmp_path / "k"
+    args = ["synth", str(out), "--format", "scared", "--frames", "2", "--size", "48x40", "-q"]
+    assert main(args) == 0
+    assert json.loads((out / "synth.json").read_text())["frames"] == 2  # the marker
+    _one_line_error(capsys, main(args), "add --overwrite")
+    assert main([*args, "--overwrite"]) == 0
+
+
+@pytest.mark.parametrize(
+    "option, message",
+    [
+        (["--size", "4097x16"], "--size '4097x16': at most 4096x4096"),
+        (["--size", "100000x100000"], "--size '100000x100000': at most 4096x4096"),
+        (["--jpeg", "--jpeg-quality", "500"], "--jpeg-quality 500: must be 0-100"),
+        (["--jpeg-quality", "-1"], "--jpeg-quality -1: must be 0-100"),
+    ],
+)
+def test_synth_refuses_a_huge_size_or_jpeg_quality_before_anything(
+    option, message, tmp_path, capsys
+):
+    out = tmp_path / "s"
+    args = ["synth", str(out), "--frames", "1", "--size", "32x32", "-q"]
+    assert main(args) == 0
+    before = _tree(out)
+    _one_line_error(capsys, main([*args, "--overwrite", *option]), message)
+    assert _tree(out) == before  # the earlier sequence is not removed for a bad option
+    _one_line_error(capsys, main(["synth", str(tmp_path / "new"), *option]), message)
+    assert not (tmp_path / "new").exists()
+
+
+def test_eval_tracking_synthetic_never_writes_over_a_user_folder(tmp_path, capsys):
+    user = tmp_path / "X"
+    (user / "rgb").mkdir(parents=True)
+    (user / "labels.pkl").write_text("USER")
+    (user / "rgb" / "000010-left.png").write_text("USER")
+    base = ["eval", "tracking", "--synthetic-frames", "21", "--synthetic-size", "64x48",
+            "--features", "orb", "-q", "-o", str(tmp_path / "e")]  # fmt: skip
+    rc = main([*base, "--synthetic", str(user)])
+    _one_line_error(capsys, rc, f"--synthetic {user}: the folder is not empty", "no synth.json")
+    assert (user / "labels.pkl").read_text() == "USER"
+    assert (user / "rgb" / "000010-left.png").read_text() == "USER"
+    assert not (tmp_path / "e").exists()  # refused before anything was written
+    rc = main([*base, "--synthetic", str(tmp_path / "s"), "--synthetic-size", "4097x48"])
+    _one_line_error(capsys, rc, "--synthetic-size 4097x48: must be at most 4096x4096")
+    assert not (tmp_path / "e").exists() and not (tmp_path / "s").exists()

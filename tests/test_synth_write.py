@@ -173,3 +173,14 @@ def test_cli_synth_bad_size_is_a_clear_error(tmp_path, capsys):
     rc = cli_main(["synth", str(tmp_path / "x"), "--size", "big"])
     assert rc == 2
     assert "--size" in capsys.readouterr().err
+
+
+def test_jpeg_quality_0_is_applied_not_taken_for_the_default(rendered, tmp_path):
+    cfg, scene, frames = rendered
+    size = {}
+    for q in (0, 50):
+        root = write_sequence(
+            cfg, tmp_path / f"q{q}", jpeg=True, jpeg_quality=q, scene=scene, frames=iter(frames)
+        )
+        size[q] = (root / "left" / "frame_000000.jpg").stat().st_size
+    assert size[0] < size[50]

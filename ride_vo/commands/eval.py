@@ -156,7 +156,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--synthetic",
         metavar="DIR",
-        help="write a generated deforming sequence in SuPeR's layout to DIR and evaluate it",
+        help="write a generated deforming sequence in SuPeR's layout to DIR and evaluate it "
+        "(DIR new, empty, or an earlier --synthetic sequence, which is replaced)",
     )
     p.add_argument(
         "--synthetic-frames", type=int, default=521, help="frames of --synthetic (default 521)"
@@ -230,9 +231,11 @@ def _at_least(option: str, values, minimum: int, unit: str = "") -> None:
             raise InputError(f"{option} {v}: must be >= {minimum}{unit}")
 
 
-def parse_size(text: str, option: str, minimum: int = SIZE_MIN) -> tuple[int, int]:
+def parse_size(
+    text: str, option: str, minimum: int = SIZE_MIN, maximum: int | None = None
+) -> tuple[int, int]:
     """``"640x480"`` -> (640, 480); an InputError naming ``option`` unless both sides are
-    integers >= ``minimum``."""
+    integers >= ``minimum`` (and <= ``maximum``)."""
     from ride_vo.errors import InputError
 
     try:
@@ -241,6 +244,8 @@ def parse_size(text: str, option: str, minimum: int = SIZE_MIN) -> tuple[int, in
         raise InputError(f"{option} {text!r}: want WxH, e.g. 640x480") from None
     if w < minimum or h < minimum:
         raise InputError(f"{option} {text}: must be at least {minimum}x{minimum} (WxH, px)")
+    if maximum is not None and (w > maximum or h > maximum):
+        raise InputError(f"{option} {text}: must be at most {maximum}x{maximum} (WxH, px)")
     return w, h
 
 
@@ -290,9 +295,15 @@ def _check_args(args) -> None:
                 f"--synthetic-frames {args.synthetic_frames}: need at least 21 "
                 "(two labelled frames)"
             )
-        parse_size(args.synthetic_size, "--synthetic-size")
+        from ride_vo.commands.synth import SIZE_MAX  # the same renderer's memory
+
+        parse_size(args.synthetic_size, "--synthetic-size", maximum=SIZE_MAX)
         _at_least("--seed", args.seed, 0)
-        if not args.synthetic:
+        if args.synthetic:
+            from ride_vo.eval.tracking import check_synthetic_folder
+
+            check_synthetic_folder(args.synthetic)  # never writes over a user's folder
+        else:
             if not args.data:
                 raise InputError("eval tracking: give a SuPeR folder DATA or --synthetic DIR")
             if not Path(args.data).is_dir():

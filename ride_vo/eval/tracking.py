@@ -13,12 +13,18 @@ Matches are GMS-filtered after matching, as the paper does after dual-softmax.
 
 :func:`write_deforming_sequence` writes a SuPeR-layout sequence with exactly known tracked
 points: a textured image under a smooth, time-varying deformation (2D), so the protocol
-can be run without SuPeR's frames.
+can be run without SuPeR's frames. It and :func:`write_synth_super` write into a new or
+empty folder, or over an earlier such sequence, which their ``synth.json`` marks; they
+refuse any other folder.
 """
 
 from __future__ import annotations
 
+import json
+import os
 import pickle
+import re
+import shutil
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -28,6 +34,10 @@ import numpy as np
 from ride_vo.errors import InputError
 
 N_NEIGHBOURS = 4
+# what the writers of generated sequences put in their folder; synth.json (written first)
+# marks it as theirs, since SuPeR's own folders have the same names
+SYNTH_MARKER = "synth.json"
+_WRITTEN = re.compile(r"synth\.json|labels\.pkl|rgb|rgb/\d{6,}-left\.png")
 
 
 # ---- SuPeR layout -----------------------------------------------------------------------
@@ -149,6 +159,45 @@ def write_super_layout(
     with open(folder / "labels.pkl", "wb") as fh:
         pickle.dump(gt, fh)
     return folder
+
+
+def check_synthetic_folder(folder: str | Path) -> bool:
+    """Whether ``folder`` holds an earlier generated sequence (then the next one replaces
+    it); False when it is new or empty; an InputError when it holds anything else."""
+    folder = Path(folder)
+    if not folder.exists():
+        return False
+    if not folder.is_dir():
+        raise InputError(f"--synthetic {folder}: not a folder")
+    paths = []  # relative to folder; links are never the writers' own
+    for root, dirs, files in os.walk(folder):
+        for name in dirs + files:
+            p = Path(root, name)
+            paths.append((p.relative_to(folder).as_posix(), p.is_symlink()))
+    if not paths:
+        return False
+    marked = (folder / SYNTH_MARKER).is_file()
+    other = sorted(rel for rel, link in paths if link or not _WRITTEN.fullmatch(rel))
+    if marked and not other:
+        return True
+    why = [] if marked else [f"has no {SYNTH_MARKER}"]
+    if other:
+        why.append(f"holds {', '.join(other[:5])}{' ...' if len(other) > 5 else ''}")
+    raise InputError(
+        f"--synthetic {folder}: the folder is not empty and not an earlier --synthetic "
+        f"sequence (it {' and '.join(why)}); choose a new or empty folder"
+    )
+
+
+def _start_synthetic_folder(folder: Path, **about) -> None:
+    """Replace an earlier generated sequence in ``folder`` (refuse anything else, see
+    :func:`check_synthetic_folder`) and mark the folder as the writer's own."""
+    if check_synthetic_folder(folder):
+        for p in folder.iterdir():
+            shutil.rmtree(p) if p.is_dir() else p.unlink()
+    folder.mkdir(parents=True, exist_ok=True)
+    text = json.dumps({"written_by": "ride_vo.eval.tracking", **about}, indent=2, default=str)
+    (folder / SYNTH_MARKER).write_text(text + "\n")
 
 
 # ---- the protocol -----------------------------------------------------------------------
@@ -352,7 +401,9 @@ def make_deforming_sequence(
 
 
 def write_deforming_sequence(folder: str | Path, **kwargs) -> Path:
-    """:func:`make_deforming_sequence` written in SuPeR's layout (see its options)."""
+    """:func:`make_deforming_sequence` written in SuPeR's layout (see its options) into a
+    new or empty ``folder`` or over an earlier generated sequence there (module docstring)."""
+    _start_synthetic_folder(Path(folder), kind="warp", **kwargs)
     frames, labels = make_deforming_sequence(**kwargs)
     return write_super_layout(folder, frames, labels)
 
@@ -425,9 +476,13 @@ def make_synth_super(
 
 def write_synth_super(folder: str | Path, **kwargs) -> Path:
     """:func:`make_synth_super` written in SuPeR's layout (labelled frames only; hidden
-    points as (0, 0, 0), which the protocol skips)."""
-    frames, labels = make_synth_super(**kwargs)
+    points as (0, 0, 0), which the protocol skips) into a new or empty ``folder`` or over an
+    earlier generated sequence there (module docstring)."""
     folder = Path(folder)
+    _start_synthetic_folder(
+        folder, kind="render", **{k: v for k, v in kwargs.items() if k != "progress"}
+    )
+    frames, labels = make_synth_super(**kwargs)
     (folder / "rgb").mkdir(parents=True, exist_ok=True)
     for k, img in frames.items():
         if not cv2.imwrite(str(frame_path(folder, k)), img):

@@ -8,7 +8,8 @@
                               world = the first frame's left camera
     times.txt                 one timestamp (s) per frame
     depth/frame_%06d.tiff     float32 z-depth (mm) along the left optical axis, NaN = no surface
-    synth.json                the SynthConfig that made it
+    synth.json                the SynthConfig that made it (written first: it marks a
+                              folder that synth wrote, which ``synth --overwrite`` may replace)
 
 ``scared`` (a SCARED keyframe, :mod:`ride_vo.datasets.scared`): ``dataset_synth/keyframe_1/``
 with ``Left_Image.png``, ``Right_Image.png`` (frame 0), ``endoscope_calibration.yaml``,
@@ -18,7 +19,8 @@ with ``Left_Image.png``, ``Right_Image.png`` (frame 0), ``endoscope_calibration.
 encoded by :func:`ride_vo.datasets.conventions.encode_scared_pose` with the world at the
 keyframe's left camera, ``timestamp`` in microseconds) and ``data/scene_points.tar.gz``
 (``scene_points%06d.tiff``: 2H x W x 3 float32 XYZ mm in that frame's left camera; top
-half for the left pixels, bottom half for the right pixels; NaN unknown).
+half for the left pixels, bottom half for the right pixels; NaN unknown). ``synth.json``
+beside ``dataset_synth/`` holds the SynthConfig, as in the folder format.
 """
 
 from __future__ import annotations
@@ -41,11 +43,18 @@ FORMATS = ("folder", "scared")
 
 
 def _imwrite(path: Path, img: np.ndarray, jpeg_quality: int | None = None) -> None:
-    params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if jpeg_quality else []
+    params = [] if jpeg_quality is None else [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
     if not cv2.imwrite(str(path), img, params):
         from ride_vo.errors import InputError
 
         raise InputError(f"{path}: cannot write image")
+
+
+def write_marker(out: Path, cfg: SynthConfig) -> None:
+    """``out/synth.json``: the SynthConfig that made the sequence. Written before anything
+    else, so that even an interrupted sequence is known as synth's own."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "synth.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
 
 
 def _tiff_bytes(arr: np.ndarray) -> bytes:
@@ -110,13 +119,11 @@ class FolderWriter:
         self.ext = ".jpg" if jpeg else ".png"
         self.quality = jpeg_quality if jpeg else None
         self.depth = depth
+        if cfg is not None:
+            write_marker(self.root, cfg)
         for sub in ("left", "right") + (("depth",) if depth else ()):
             (self.root / sub).mkdir(parents=True, exist_ok=True)
         write_calibration_yaml(self.root / "endoscope_calibration.yaml", calib)
-        if cfg is not None:
-            (self.root / "synth.json").write_text(
-                json.dumps(dataclasses.asdict(cfg), indent=2) + "\n"
-            )
         self.times: list[float] = []
         self.poses: list[np.ndarray] = []
 
@@ -165,6 +172,7 @@ class ScaredWriter:
 
         self.scene = scene
         self.calib = scene.calibration
+        write_marker(Path(out), scene.cfg)
         self.root = Path(out) / keyframe
         (self.root / "data").mkdir(parents=True, exist_ok=True)
         self.depth = depth
