@@ -93,8 +93,15 @@ def _on_sigint(signum, frame) -> None:
 
 
 def _ignore_signals() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    # a handler that does nothing, not SIG_IGN: a signal already pending when this runs
+    # (Ctrl-C and SIGTERM together) would otherwise print "Signal 15 ignored due to race
+    # condition" with a traceback
+    signal.signal(signal.SIGINT, _do_nothing)
+    signal.signal(signal.SIGTERM, _do_nothing)
+
+
+def _do_nothing(signum, frame) -> None:
+    pass
 
 
 def _not_available(name: str, issue: str):

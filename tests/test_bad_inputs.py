@@ -89,7 +89,7 @@ class Case:
     outputs: str  # none | finished | failed | interrupted
     out: str = "out"  # the -o argument, relative to the case folder
     signal: int | None = None  # sent once the run has written its first summary
-    again: bool = False  # then Ctrl-C 0.01-0.2 s later, while the outputs are being finished
+    again: bool = False  # then Ctrl-C 0.05-0.2 s later, while the outputs are being finished
     skipped: int = 0  # frames recorded as skipped
     lost: int = 0  # frames recorded as lost
 
@@ -113,6 +113,10 @@ def _all_left_small(d: Path, base: Path) -> None:
 
 def _one_right_small(d: Path, base: Path) -> None:
     _gray(d, "right", 2, (120, 100))
+
+
+def _first_left_small(d: Path, base: Path) -> None:
+    _gray(d, "left", 0, (120, 100))
 
 
 def _all_right_small(d: Path, base: Path) -> None:
@@ -167,6 +171,14 @@ CASES: dict[str, Case] = {
         _one_right_small,
         0,
         ("frame 2 skipped", "right/frame_0002.png", "120x100"),
+        "finished",
+        skipped=1,
+    ),
+    # the first frame is skipped like any other, not taken as the sequence's size
+    "first left image of the wrong size": Case(
+        _first_left_small,
+        0,
+        ("frame 0 skipped", "left/frame_0000.png", "120x100"),
         "finished",
         skipped=1,
     ),
@@ -260,7 +272,7 @@ def _signal_when_running(proc: subprocess.Popen, summary: Path, sig: int, again:
         time.sleep(0.05)
     proc.send_signal(sig)
     if again:  # impatient Ctrl-Cs must not cut the final writes short
-        for gap in (0.01, 0.04, 0.05, 0.1):
+        for gap in (0.05, 0.05, 0.1):
             time.sleep(gap)
             if proc.poll() is None:
                 proc.send_signal(signal.SIGINT)

@@ -472,10 +472,14 @@ def main(args: argparse.Namespace) -> int:
     import signal
 
     def _term(signum, frame):  # `kill PID`: stop like Ctrl-C, saving last.pt first
-        # a second signal must not cut that save short
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        # a second signal must not cut that save short (a handler that does nothing, not
+        # SIG_IGN, which prints a traceback for a signal already pending)
+        signal.signal(signal.SIGTERM, _ignore)
+        signal.signal(signal.SIGINT, _ignore)
         raise KeyboardInterrupt
+
+    def _ignore(signum, frame):
+        pass
 
     previous = signal.signal(signal.SIGTERM, _term)
     try:

@@ -19,7 +19,7 @@ Formats read by :func:`read_calibration` (chosen by the file suffix):
 ``unit``, when given, must be ``"mm"`` (or ``"m"``, converted to mm).
 
 Image size: taken from the file when it has one, else from the caller's ``image_size``
-(the readers pass the size of the first image). :func:`check_image_size` raises
+(the readers pass the size of the first images). :func:`check_image_size` raises
 ``InputError`` when a calibration's size disagrees with the images; when the file gives
 no size it still rejects a calibration whose principal point lies outside the central
 half of the image (the typical sign of a calibration made at another resolution, e.g. a

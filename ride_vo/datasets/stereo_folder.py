@@ -16,7 +16,8 @@ Layout (``ROOT/``)::
 
 Calibration keys and layouts: :mod:`ride_vo.datasets.calibration` (``calibration=``
 overrides the file). Its image size (or, without one, the principal-point check) must
-agree with the first readable left image.
+agree with the size of most of the first five readable left images (a frame of another
+size is skipped, the first one included).
 
 Timestamps (s), first that applies: ``times.txt``; ``index / fps`` for an explicit
 ``fps``; when the ground-truth file's header states ``timestamp = (frame_index-K)*S s``,
@@ -131,6 +132,21 @@ def first_readable(files: list[Path]) -> tuple[int, np.ndarray]:
     raise InputError(f"no readable image: {reasons[0] if reasons else 'no files'}")
 
 
+def typical_size(files: list[Path], look: int = 5) -> tuple[int, int]:
+    """(width, height) of most of the first ``look`` readable images (the first one's on a
+    tie): one odd first frame then reads as an odd frame, skipped like any later one,
+    instead of setting the size that every other frame fails (InputError if none reads)."""
+    k, img = first_readable(files)
+    sizes = [image_size_of(img)]
+    for f in files[k + 1 :]:
+        if len(sizes) == look:
+            break
+        other, _ = read_image(f)
+        if other is not None:
+            sizes.append(image_size_of(other))
+    return max(sizes, key=sizes.count)  # max keeps the first of equal counts
+
+
 class StereoFolderSequence(Sequence):
     """A stereo folder (module docstring). ``seq[i]`` gives raw, unrectified images."""
 
@@ -160,7 +176,7 @@ class StereoFolderSequence(Sequence):
             )
         n = len(self.left_files)
         self._warn_unpaired_names()
-        # calibration, checked against the first readable left image
+        # calibration, checked against the size of most of the first readable left images
         calib_path = Path(calibration) if calibration is not None else find_calibration(root)
         if calib_path is None:
             raise InputError(
@@ -168,10 +184,9 @@ class StereoFolderSequence(Sequence):
                 "calibration.yaml or calibration.json)"
             )
         try:
-            _, img0 = first_readable(self.left_files)
+            size = typical_size(self.left_files)
         except InputError as exc:
             raise InputError(f"{root / 'left'}: {exc}") from None
-        size = image_size_of(img0)
         calib = read_calibration(calib_path)
         if not calib.is_stereo:
             raise InputError(
