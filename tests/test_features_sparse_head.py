@@ -157,7 +157,9 @@ def test_int8_export_keeps_the_score_tail_float_and_quantises_the_trunk(tmp_path
     # re-exporting removes the int8 copies it would make stale
     ex.export_random("ride-tiny", p, seed=3)
     assert not q.exists() and not qt.exists()
-    with pytest.raises(InputError, match="missing"):
+    from ride_vo.errors import NotAvailableError
+
+    with pytest.raises(NotAvailableError, match="missing"):  # exit 3, as a missing model
         RideExtractor(p, precision="int8")
 
 

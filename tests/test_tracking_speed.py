@@ -14,7 +14,7 @@ from tracker_scene import make_sequence
 
 from ride_vo import outputs
 from ride_vo.datasets import open_sequence
-from ride_vo.errors import InputError
+from ride_vo.errors import InputError, NotAvailableError
 from ride_vo.tracker import TrackerConfig, track
 
 
@@ -149,8 +149,8 @@ def test_int8_export_and_precision_option(tmp_path):
     m = tmp_path / "m.onnx"
     shutil.copy(src, m)
     shutil.copy(src.with_suffix(".json"), m.with_suffix(".json"))
-    with pytest.raises(InputError, match="int8"):
-        RideExtractor(m, precision="int8")  # not exported yet: says how to make it
+    with pytest.raises(NotAvailableError, match="int8"):
+        RideExtractor(m, precision="int8")  # not exported yet: says how to make it (exit 3)
     imgs = tmp_path / "imgs"
     imgs.mkdir()
     rng = np.random.default_rng(0)

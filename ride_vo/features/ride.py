@@ -409,8 +409,8 @@ def precision_path(model_path: Path, precision: str) -> Path:
         return model_path
     q = model_path.with_name(model_path.stem + ".int8.onnx")
     how = f"write it with `ride-vo export {model_path} --int8 IMAGES` (calibrated on frames of IMAGES)"
-    if not q.is_file():
-        raise InputError(f"precision int8: {q} is missing; {how}")
+    if not q.is_file():  # exit 3, as for a missing fp32 model
+        raise NotAvailableError(f"precision int8: {q} is missing; {how}")
     try:
         src = json.loads(q.with_suffix(".json").read_text())["quantization"]["calibration_frames"]
         want = src.get("source_sha256")
