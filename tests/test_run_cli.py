@@ -109,3 +109,10 @@ def test_set_values_are_json_then_numbers_then_text():
     got = parse_settings(["ratio=.5", "ba_iterations=+3", "x=5.", "m=ratio", "r=false", "n=nan"])
     assert got == {"ratio": 0.5, "ba_iterations": 3, "x": 5.0, "m": "ratio", "r": False, "n": "nan"}
     assert TrackerConfig.from_dict({"ratio": got["ratio"]}).ratio == 0.5
+
+
+def test_ground_truth_that_is_a_folder_says_so(tmp_path, capsys):
+    root, _ = make_sequence(tmp_path / "s", n_frames=2)
+    rc = main(["run", str(root), "--ground-truth", str(tmp_path), "-o", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "a folder, not a TUM trajectory file" in err and "Traceback" not in err

@@ -136,10 +136,9 @@ class MonoSequence(Sequence):
         else:
             self.frame_numbers = list(range(n))
         gt_path = Path(ground_truth) if ground_truth is not None else folder / "groundtruth.txt"
-        if ground_truth is not None and not gt_path.is_file():
-            raise InputError(f"ground truth {gt_path}: file not found")
         self.poses = {}
-        if gt_path.is_file() and (ground_truth is not None or self.video is None):
+        # a named file must read (read_ground_truth says why not: missing, a folder, ...)
+        if ground_truth is not None or (gt_path.is_file() and self.video is None):
             gt = read_ground_truth(gt_path)
             self.poses = poses_for_frames(gt, self.frame_numbers, self.timestamps)
         self._n = n

@@ -199,9 +199,11 @@ class StereoFolderSequence(Sequence):
         self.frame_numbers = self._frame_numbers()
         # ground truth and timestamps
         gt_path = Path(ground_truth) if ground_truth is not None else root / "groundtruth.txt"
-        if ground_truth is not None and not gt_path.is_file():
-            raise InputError(f"ground truth {gt_path}: file not found")
-        self.gt = read_ground_truth(gt_path) if gt_path.is_file() else None
+        # a named file must read (read_ground_truth says why not: missing, a folder, ...);
+        # the folder's own groundtruth.txt is optional
+        self.gt = (
+            read_ground_truth(gt_path) if ground_truth is not None or gt_path.is_file() else None
+        )
         times_path = root / "times.txt"
         if times_path.is_file():
             self.timestamps = read_times(times_path, n)
