@@ -319,3 +319,29 @@ def test_cli_export_checkpoint_with_int8_writes_both(tmp_path, tiny_checkpoint, 
     files = meta["quantization"]["calibration_frames"]["files"]
     assert files == ["frame_00001.png", "frame_00003.png"]
     assert out.is_file() and (tmp_path / "out" / "x.int8.onnx").is_file()
+
+
+def test_cli_export_refuses_to_calibrate_on_evaluation_frames(tmp_path, capsys, monkeypatch):
+    """Frames 101-191 of scared_d9_640 are evaluation data (the training loader refuses
+    them): --int8 calibration on them is refused before anything is written; frames
+    1-100 of the same folder are fine."""
+    import cv2
+
+    from ride_vo.commands.export import calibration_images
+
+    left = tmp_path / "scared_d9_640" / "left"
+    left.mkdir(parents=True)
+    img = np.full((48, 64), 128, np.uint8)
+    for k in range(1, 106):
+        cv2.imwrite(str(left / f"frame_{k:05d}.png"), img)
+    models = tmp_path / "models"
+    models.mkdir()
+    monkeypatch.setenv("RIDE_VO_MODEL_DIR", str(models))
+    data = str(tmp_path / "scared_d9_640")
+    for frames in ("95-105", "101-105"):
+        args = ["export", "--random", "ride-tiny", "--int8", data, "--calibration-frames", frames]
+        assert cli_main(args) == 2
+        _one_line_error(capsys, f"--calibration-frames {frames}", "101-105", "evaluation data",
+                        "1-100")  # fmt: skip
+        assert not any(models.iterdir())
+    assert len(calibration_images(tmp_path / "scared_d9_640", "1-100", 8)) == 8

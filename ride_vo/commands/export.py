@@ -54,7 +54,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--calibration-frames",
         default="1-100",
         help="int8 calibration frames: FIRST-LAST (1-based, in file-name order) of IMAGES "
-        "(default 1-100; never calibrate on evaluation frames)",
+        "(default 1-100); evaluation frames (those `ride-vo train` refuses, e.g. 101-191 of "
+        "scared_d9_640) are refused",
     )
     p.add_argument(
         "--calibration-count",
@@ -331,10 +332,41 @@ def calibration_images(folder: Path, frames: str, count: int) -> list[Path]:
         raise InputError(
             f"export --calibration-frames {frames}: {d} has frames 1-{len(files)} only"
         )
+    check_not_evaluation_frames(files, a, b, frames)
     if count < 1:
         raise InputError("export --calibration-count must be at least 1")
     idx = sorted({int(round(v)) for v in np.linspace(a - 1, b - 1, min(count, b - a + 1))})
     return [files[i] for i in idx]
+
+
+def check_not_evaluation_frames(files: list[Path], a: int, b: int, frames: str) -> None:
+    """InputError when frames ``a``-``b`` (1-based) of ``files`` include evaluation data:
+    the rule of the training loader (:func:`ride_vo.ride.train.data.check_not_evaluation`,
+    e.g. frames 101-191 of scared_d9_640), with each file's number as training reads it
+    (the last number in its name, else its position)."""
+    from ride_vo.errors import InputError
+    from ride_vo.ride.train.data import check_not_evaluation, frame_number
+
+    numbers = [frame_number(p) for p in files]
+    if None in numbers:
+        numbers = list(range(1, len(files) + 1))
+
+    def evaluation(k: int) -> bool:  # k: 1-based position
+        try:
+            check_not_evaluation(files[k - 1], numbers[k - 1])
+        except InputError:
+            return True
+        return False
+
+    bad = [k for k in range(a, b + 1) if evaluation(k)]
+    if not bad:
+        return
+    first = next(k for k in range(1, len(files) + 1) if evaluation(k))
+    safe = f": use frames within 1-{first - 1}" if first > 1 else ""
+    raise InputError(
+        f"export --calibration-frames {frames}: frames {bad[0]}-{bad[-1]} of {files[0].parent} "
+        f"are evaluation data, which `ride-vo train` refuses too; never calibrate on them{safe}"
+    )
 
 
 def calibration_inputs(
