@@ -404,6 +404,8 @@ def test_input_scale_keeps_one_content_scale_across_canvas_sizes(tmp_path, capsy
         (["rotation", "{seq}", "--eps", "-1"], "--eps -1.0: must be positive and finite"),
         (["rotation", "{seq}", "--eps", "3", "nan"], "--eps nan: must be positive"),
         (["rotation", "{seq}", "--angle-step", "nan"], "--angle-step nan: must be positive"),
+        (["rotation", "{seq}", "--angle-step", "400"], "--angle-step 400.0: must be below 360"),
+        (["rotation", "{seq}", "--angle-step", "360"], "--angle-step 360.0: must be below 360"),
         (["rotation", "{seq}", "--ds-threshold", "5"], "--ds-threshold 5.0: must be in [0, 1)"),
         (["rotation", "{seq}", "--ds-threshold", "-0.5"], "--ds-threshold -0.5: must be in"),
         (["rotation", "{seq}", "--ds-temperature", "inf"], "--ds-temperature inf: must be"),
@@ -539,3 +541,182 @@ def test_eval_frames_and_pairs_say_what_is_wrong(stereo_seq, tmp_path, capsys, a
     rc = _run([action, str(stereo_seq), *rest, "--features", "sift", "-o", str(tmp_path), "-q"])
     err = capsys.readouterr().err
     assert rc == 2 and why in err and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize("action", ["pose", "rotation"])
+@pytest.mark.parametrize("stop, rc", [("KeyboardInterrupt", 130), ("Terminated", 143)])
+def test_eval_stopped_keeps_the_finished_methods(
+    stereo_seq, tmp_path, monkeypatch, capsys, action, stop, rc
+):
+    """Ctrl-C (KeyboardInterrupt) or SIGTERM (the CLI raises Terminated in the main thread)
+    in the middle of the second method: exit 130 / 143, and results.json / results.md keep
+    the first method complete, the second over the pairs it finished (marked partial) and
+    name the third as not run."""
+    from ride_vo import cli
+    from ride_vo.eval.methods import Method
+
+    calls = {"sift": 0}
+    extract = Method.extract
+
+    def stopping(self, image):
+        if self.name == "sift":
+            calls["sift"] += 1
+            if calls["sift"] == 3:  # the second pair of sift: its first is done
+                raise getattr(cli, stop, KeyboardInterrupt)()
+        return extract(self, image)
+
+    monkeypatch.setattr(Method, "extract", stopping)
+    out = tmp_path / "o"
+    extra = ["--angle-step", "90"] if action == "rotation" else []
+    rc_got = _run([action, str(stereo_seq), *extra, "--features", "orb", "sift", "akaze",
+                   "-o", str(out), "-q"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert rc_got == rc and "Traceback" not in err, err
+    r = json.loads((out / "results.json").read_text())
+    assert r["status"] == "interrupted"
+    assert r["stopped_by"] == ("SIGTERM" if rc == 143 else "Ctrl-C (SIGINT)")
+    assert r["finished"] == ["orb:mnn"] and r["partial"] == {"sift:mnn": 1}
+    assert r["not_run"] == ["akaze:mnn"]
+    full = 5 if action == "pose" else 5 * 4  # 5 frames (x 4 angles)
+    assert r["results"]["orb:mnn"]["complete"] and len(r["results"]["orb:mnn"]["pairs"]) == full
+    assert not r["results"]["sift:mnn"]["complete"]
+    assert len(r["results"]["sift:mnn"]["pairs"]) == 1
+    md = (out / "results.md").read_text()
+    assert "**status: interrupted**" in md and "| sift:mnn (partial) |" in md
+    assert "not run: akaze:mnn" in md
+
+
+def test_eval_sigterm_mid_run_keeps_what_was_done(tmp_path):
+    """A real SIGTERM (`timeout`, batch schedulers) once the first pairs are done: exit 143,
+    no traceback, results.json status interrupted with the pairs measured so far."""
+    import os
+    import re
+    import signal
+    import subprocess
+    import sys
+    import threading
+    import time
+
+    img = tmp_path / "big.png"
+    cv2.imwrite(str(img), cv2.resize(_texture(3), (480, 360)))
+    out = tmp_path / "o"
+    argv = ["eval", "rotation", str(img), "--angle-step", "1", "--features", "orb", "sift",
+            "-o", str(out)]  # fmt: skip
+    env = {k: v for k, v in os.environ.items() if k != "RIDE_VO_MODEL_DIR"}
+    proc = subprocess.Popen([sys.executable, "-m", "ride_vo", *argv], env=env, cwd=tmp_path,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+    err = bytearray()
+
+    def read() -> None:
+        while chunk := os.read(proc.stderr.fileno(), 4096):
+            err.extend(chunk)
+
+    reader = threading.Thread(target=read)
+    reader.start()
+    try:
+        deadline = time.monotonic() + 120
+        while not re.search(rb"\| *[1-9]\d*/\d+ ", bytes(err)):  # the bar: some pairs done
+            assert proc.poll() is None, bytes(err).decode()
+            assert time.monotonic() < deadline, "no pair done within 120 s"
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=120)
+    finally:
+        proc.kill()
+        reader.join()
+    text = bytes(err).decode()
+    assert proc.returncode == 143 and "Traceback" not in text, text
+    assert text.strip().splitlines()[-1] == "ride-vo eval: terminated (SIGTERM)", text
+    r = json.loads((out / "results.json").read_text())
+    assert r["status"] == "interrupted" and r["stopped_by"] == "SIGTERM"
+    assert sum(len(v["pairs"]) for v in r["results"].values()) >= 1
+    assert (out / "results.md").is_file()
+
+
+def _break_frame(seq: Path, tmp: Path, frames=(3,)) -> Path:
+    """A copy of ``seq`` with the left image of each of ``frames`` truncated to 200 bytes."""
+    import shutil
+
+    d = tmp / "broken"
+    shutil.copytree(seq, d)
+    for n in frames:
+        p = d / "left" / f"frame_{n:05d}.png"
+        p.write_bytes(p.read_bytes()[:200])
+    return d
+
+
+@pytest.mark.parametrize(
+    "argv, pairs, lost",
+    [
+        (["pose"], 4, ["stereo-3"]),
+        (["pose", "--pairs", "temporal", "--gaps", "1", "2"], 3, ["gap1-2-3", "gap1-3-4",
+                                                                  "gap2-1-3", "gap2-3-5"]),
+        (["rotation", "--angle-step", "90"], 4 * 4, None),
+    ],
+)  # fmt: skip
+def test_eval_a_corrupt_frame_is_skipped_and_recorded(
+    stereo_seq, tmp_path, capsys, argv, pairs, lost
+):
+    """One truncated left image: the pairs that need it are left out and listed, the rest
+    is evaluated (exit 0); the README's promise for a single unreadable frame."""
+    seq = _break_frame(stereo_seq, tmp_path)
+    out = tmp_path / "o"
+    rc = _run([argv[0], str(seq), *argv[1:], "--features", "orb", "-o", str(out), "-q"])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    r = json.loads((out / "results.json").read_text())
+    assert r["status"] == "complete"
+    assert [s["frame"] for s in r["skipped_frames"]] == [3]
+    assert "frame_00003.png" in r["skipped_frames"][0]["reason"]
+    assert len(r["results"]["orb:mnn"]["pairs"]) == pairs
+    if lost is not None:
+        assert r["skipped_pairs"] == lost
+    assert "unreadable frames skipped: 1" in (out / "results.md").read_text()
+
+
+@pytest.mark.parametrize("action", ["pose", "rotation"])
+def test_eval_nothing_readable_is_one_line_error(stereo_seq, tmp_path, capsys, action):
+    """Every frame asked for is unreadable: exit 2 and one line naming the first one."""
+    seq = _break_frame(stereo_seq, tmp_path, frames=(2, 3))
+    argv = [action, str(seq), "--frames", "2-3", "--features", "orb", "-o", str(tmp_path / "o")]
+    rc = _run([*argv, "-q"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err, err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("ride-vo eval: error: ") and "frame_00002.png" in last, err
+    assert ("all 2 frames unreadable" if action == "pose" else "none of the 2 frames") in last
+
+
+@pytest.mark.parametrize(
+    "case, words",
+    [
+        ("disjoint", ["only 0 poses share timestamps", "100.000..100.800 s", "0.000..0.800 s"]),
+        ("rpe-delta", ["--rpe-delta", "only 5 poses", "4 or less"]),
+        ("run folder", ["estimate", "without trajectory.txt"]),
+        ("other folder", ["estimate", "no trajectory.txt in it"]),
+    ],
+)
+def test_eval_traj_says_why_it_cannot_score(stereo_seq, tmp_path, capsys, case, words):
+    """No common timestamps (both time ranges named), an RPE step longer than the
+    trajectory, a run folder without trajectory.txt: exit 2, one line each."""
+    from ride_vo.datasets.ground_truth import read_ground_truth
+
+    gt_file = stereo_seq / "groundtruth.txt"
+    gt = read_ground_truth(gt_file)
+    late = tmp_path / "late.txt"
+    write_tum(late, gt.timestamps + 100.0, gt.T_wc, unit_mm=True)
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "summary.json").write_text("{}\n")
+    argv = {
+        "disjoint": [late, gt_file],
+        "rpe-delta": [gt_file, gt_file, "--rpe-delta", "5"],
+        "run folder": [run_dir, gt_file],
+        "other folder": [tmp_path, gt_file],
+    }[case]
+    rc = _run(["traj", *map(str, argv), "-o", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err, err
+    assert err.startswith("ride-vo eval: error: ") and err.count("\n") == 1, err
+    for w in words:
+        assert w in err, err

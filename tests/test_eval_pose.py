@@ -206,3 +206,39 @@ def test_keyframe_pairs_through_a_generated_scared_keyframe(tmp_path):
         i, j = p.meta["frames"]
         R, t = P.relative_from_poses(T[i], T[j])
         assert np.allclose(p.R, R, atol=1e-6) and np.allclose(p.t, t, atol=1e-4)
+
+
+def test_temporal_pairs_leave_out_and_name_the_pairs_of_an_unreadable_frame():
+    img = np.zeros((8, 8), np.uint8)
+    lost: list[str] = []
+    pairs = P.temporal_pairs(
+        [img, None, img, img], [np.eye(4)] * 4, K, None, gaps=[1, 2], unreadable=lost
+    )
+    assert [p.name for p in pairs] == ["gap1-2-3", "gap2-0-2"]
+    assert lost == ["gap1-0-1", "gap1-1-2", "gap2-1-3"]
+
+
+def test_benchmarks_run_method_by_method_and_keep_the_given_order():
+    """Methods sharing an extractor run together (one extraction per image for sift:mnn
+    and sift:ratio, even apart in the list); each is finished before the next starts, and
+    the results keep the order given."""
+    import cv2
+
+    from ride_vo.eval.methods import parse_methods
+    from ride_vo.eval.rotation import rotation_benchmark
+
+    methods = parse_methods(["sift:mnn", "orb", "sift:ratio"])
+    assert [[m.label for m in g] for g in P.feature_groups(methods)] == [
+        ["sift:mnn", "sift:ratio"],
+        ["orb:mnn"],
+    ]
+    rng = np.random.default_rng(0)
+    img = cv2.GaussianBlur((rng.random((96, 128)) * 255).astype(np.uint8), (5, 5), 1.5)
+    seen = []
+    for m in methods:
+        extract = m.extract
+        m.extract = lambda image, m=m, extract=extract: seen.append(m.label) or extract(image)
+    res = rotation_benchmark([("a", img)], methods, [0.0, 90.0], [3.0])
+    assert list(res) == ["sift:mnn", "orb:mnn", "sift:ratio"]
+    assert all(r["complete"] and len(r["pairs"]) == 2 for r in res.values())
+    assert seen == ["sift:mnn"] * 3 + ["orb:mnn"] * 3  # source + two targets, per extractor

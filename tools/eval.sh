@@ -11,7 +11,8 @@ Usage: bash tools/eval.sh [OPTIONS] [OUT]
 
 Runs `ride-vo eval` for the learned models (the learned rows of docs/RESULTS.md), with
 SIFT beside them on the same pairs: SIFT must reproduce its classical row, which shows
-the pairs are the same. Resumable: a step whose OUT/<step>/results.json exists is skipped.
+the pairs are the same. Resumable: a step whose OUT/<step>/results.json exists is skipped
+(unless it says "status": "interrupted": a step stopped by Ctrl-C or SIGTERM runs again).
 Logs in OUT/<step>.log. OUT defaults to runs/eval.
 
 Options:
@@ -131,13 +132,16 @@ feats() {  # learned models (ride-t also with the extra matchers given), then cl
   [ "$CLASSICAL" = 1 ] && out+=" $classical"
   echo $out
 }
+finished() {  # step name: its results.json is there and not that of an interrupted run
+  [ -f "$OUT/$1/results.json" ] && ! grep -q '"status": "interrupted"' "$OUT/$1/results.json"
+}
 wanted() {  # step name: selected by STEPS and not done yet
-  [ ! -f "$OUT/$1/results.json" ] && { [ "$STEPS" = all ] || [[ " $STEPS " == *" $1 "* ]]; }
+  ! finished "$1" && { [ "$STEPS" = all ] || [[ " $STEPS " == *" $1 "* ]]; }
 }
 step() {  # name, then the ride-vo arguments
   local name=$1
   shift
-  if [ -f "$OUT/$name/results.json" ]; then echo "skip $name (done)"; return; fi
+  if finished "$name"; then echo "skip $name (done)"; return; fi
   wanted "$name" || return
   echo "$(date -u +%H:%M:%S) start $name: ride-vo $*"
   local t0=$SECONDS

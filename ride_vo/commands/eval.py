@@ -9,6 +9,11 @@ its output folder (default ``runs/eval/<action>/``).
 - ``eval tracking DATA``: SuPeR's tissue-tracking protocol (``--synthetic`` writes and
   evaluates a generated deforming sequence).
 - ``eval traj EST GT``: ATE / RPE with evo, plots of both trajectories.
+
+``eval rotation`` and ``eval pose`` run the methods one after the other; Ctrl-C or SIGTERM
+writes the methods finished so far (results ``status: interrupted``, a method stopped part
+way marked partial) before the exit 130 / 143. A frame that cannot be read is left out and
+listed in the results (``skipped_frames``); only a run with nothing usable left fails.
 """
 
 from __future__ import annotations
@@ -109,7 +114,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", help="frame numbers of a sequence folder, e.g. 101-191")
     p.add_argument("--count", type=int, default=10, help="frames spread over --frames (default 10)")
     p.add_argument(
-        "--angle-step", type=float, default=10.0, help="degrees between targets (default 10)"
+        "--angle-step",
+        type=float,
+        default=10.0,
+        help="degrees between targets 0, step, 2 step, ... below 360 (default 10; in (0, 360))",
     )
     p.add_argument(
         "--eps", type=float, nargs="+", default=[3.0, 5.0, 10.0], help="MMA thresholds, px"
@@ -278,6 +286,11 @@ def _check_args(args) -> None:
         if args.count < 1:
             raise InputError(f"--count {args.count}: need at least 1 frame")
         _positive("--angle-step", args.angle_step, " (degrees)")
+        if args.angle_step >= 360:  # the targets are 0, step, 2 step, ... below 360
+            raise InputError(
+                f"--angle-step {args.angle_step}: must be below 360 (degrees); a larger step "
+                "leaves only the unrotated 0-degree target"
+            )
         _positive("--eps", args.eps, " (px)")
     elif action == "pose":
         _at_least("--every", args.every, 1)
@@ -464,61 +477,92 @@ def _finish(out: Path, md: str, payload: dict) -> str:
 def _rotation(args, out: Path) -> str:
     import numpy as np
 
-    from ride_vo.eval.report import md_table, plot_rotation_curve
     from ride_vo.eval.rotation import rotation_benchmark
 
-    images = _rotation_images(args)
+    images, skipped = _rotation_images(args)
     angles = list(np.arange(0.0, 360.0 - 1e-9, args.angle_step))
     methods = _methods(args)
-    with _bar(len(methods) * len(images) * len(angles), args.quiet, "rotation") as bar:
-        res = rotation_benchmark(images, methods, angles, args.eps, progress=bar.update)
+    res: dict = {}
+    try:
+        with _bar(len(methods) * len(images) * len(angles), args.quiet, "rotation") as bar:
+            rotation_benchmark(images, methods, angles, args.eps, progress=bar.update, results=res)
+    except KeyboardInterrupt as exc:
+        stop = _stopped(exc, res, methods, len(images) * len(angles))
+        _rotation_report(args, out, res, images, angles, skipped, stop)
+        _say_kept(args, out, stop)
+        raise
+    return _rotation_report(args, out, res, images, angles, skipped)
+
+
+def _rotation_report(args, out: Path, res, images, angles, skipped, stop=None) -> str:
+    """results.md, results.json and the plot of ``eval rotation``; ``stop``: the
+    :func:`_stopped` record of an interrupted run."""
+    from ride_vo.eval.report import md_table, plot_rotation_curve, write_json
+
     eps = [float(e) for e in args.eps]
+    payload = {
+        "experiment": "rotation",
+        **_status(stop),
+        "angles": angles,
+        "eps": eps,
+        "images": [n for n, _ in images],
+        "skipped_frames": skipped,
+        "results": res,
+    }
+    write_json(out / "results.json", payload)  # first: it survives a stop while plotting
     rows = [
-        [k]
+        [_row_label(k, v)]
         + [v["mma"][e] for e in eps]
         + [f"{v['mean_keypoints']:.0f}", f"{v['mean_matches']:.0f}"]
         for k, v in res.items()
     ]
     md = _header(
         "Matching under in-plane rotation (MMA)",
-        [
+        (stop["lines"] if stop else [])
+        + [
             _match_desc(args),
             f"{len(images)} source images x {len(angles)} angles (0..{angles[-1]:g} deg)",
             "images: " + ", ".join(n for n, _ in images),
-        ],
+        ]
+        + _skipped_lines(skipped),
     )
     md += md_table(["method"] + [f"MMA@{e:g}px" for e in eps] + ["keypoints", "matches"], rows)
-    groups = list(next(iter(res.values()))["by_offset"]) if res else []
-    if groups:
+    first = next(iter(res.values()))["by_offset"] if res else {}
+    if first:
         md += (
             f"\n## MMA@{eps[0]:g} by distance to the nearest multiple of 45 deg\n\n"
             "Columns: quarter turns (multiples of 90), 0 (the other multiples of 45), the "
             "distance in degrees, off-grid (15 deg or more off), all; in brackets the number "
             f"of pairs. Last rows: correct matches at {eps[0]:g} px per pair.\n\n"
         )
-        first = next(iter(res.values()))["by_offset"]
-        heads = ["method"] + [f"{g} ({first[g]['pairs']})" for g in groups]
+        heads = ["method"] + [f"{g} ({first[g]['pairs']})" for g in first]
+
+        def mma(v, g):  # a method stopped part way may lack some groups
+            o = v["by_offset"].get(g)
+            return o["mma"][eps[0]] if o else float("nan")
+
+        def correct(v, g):
+            o = v["by_offset"].get(g)
+            return f"{o['correct']:.0f}" if o else "-"
+
         md += md_table(
             heads,
-            [[k] + [v["by_offset"][g]["mma"][eps[0]] for g in groups] for k, v in res.items()]
+            [[_row_label(k, v)] + [mma(v, g) for g in first] for k, v in res.items()]
             + [
-                [f"{k} correct/pair"] + [f"{v['by_offset'][g]['correct']:.0f}" for g in groups]
+                [f"{_row_label(k, v)} correct/pair"] + [correct(v, g) for g in first]
                 for k, v in res.items()
             ],
         )
-    plot_rotation_curve(res, out / "mma_per_angle.png", eps=eps[0])
-    md += f"\n![MMA@{eps[0]:g} per angle](mma_per_angle.png)\n"
-    payload = {
-        "experiment": "rotation",
-        "angles": angles,
-        "eps": eps,
-        "images": [n for n, _ in images],
-        "results": res,
-    }
-    return _finish(out, md, payload)
+    if res:
+        plot_rotation_curve(res, out / "mma_per_angle.png", eps=eps[0])
+        md += f"\n![MMA@{eps[0]:g} per angle](mma_per_angle.png)\n"
+    (out / "results.md").write_text(md)
+    return md
 
 
-def _rotation_images(args) -> list:
+def _rotation_images(args) -> tuple[list, list[dict]]:
+    """(name, image) of each source image, and the sequence frames left out as unreadable
+    (``{"frame", "reason"}``): a single bad frame is skipped, not fatal."""
     import cv2
 
     from ride_vo.datasets.images import read_image
@@ -530,14 +574,22 @@ def _rotation_images(args) -> list:
 
         seq = open_eval_sequence(ins[0])
         nums = spread(parse_range(args.frames, seq.numbers), args.count)
-        return [(f"{ins[0].name}#{n}", seq.left(n)) for n in nums]
+        frames = [(n, seq.read(n)) for n in nums]
+        images = [(f"{ins[0].name}#{n}", _gray(f.left)) for n, f in frames if f is not None]
+        skipped = _skipped_frames(seq, nums)
+        if not images:
+            raise InputError(
+                f"{ins[0]}: none of the {len(nums)} frames {nums[0]}..{nums[-1]} could be "
+                f"read (frame {skipped[0]['frame']}: {skipped[0]['reason']})"
+            )
+        return images, skipped
     images = []
     for p in ins:
         img, err = read_image(p, cv2.IMREAD_GRAYSCALE)
         if img is None:
             raise InputError(err)
         images.append((p.name, img))
-    return images
+    return images, []
 
 
 # ---- pose -------------------------------------------------------------------------------
@@ -546,20 +598,14 @@ def _rotation_images(args) -> list:
 def _pose(args, out: Path) -> str:
     from ride_vo.errors import InputError
     from ride_vo.eval.pose import pose_benchmark, rolled_pair
-    from ride_vo.eval.report import (
-        md_table,
-        plot_pose_by,
-        plot_pose_cdf,
-        plot_pose_groups,
-        pose_by,
-        pose_pivot,
-    )
 
-    pairs, nums, truth, why = [], [], "", []
+    pairs, nums, truth, why, skipped, lost = [], [], "", [], [], []
     for data in args.data:
-        got, n_used, truth, reason = _pose_pairs(args, data)
+        got, n_used, truth, reason, bad, gone = _pose_pairs(args, data)
         pairs += got
         nums += n_used
+        skipped += bad
+        lost += gone
         if not got and reason:
             why.append(reason if len(args.data) == 1 else f"{data}: {reason}")
     if not pairs:
@@ -580,16 +626,55 @@ def _pose(args, out: Path) -> str:
             parts.append(f"roll {p.meta['roll']:g}")
         return ", ".join(parts) or "all"
 
-    with _bar(len(methods) * len(pairs), args.quiet, "pose") as bar:
-        res = pose_benchmark(
-            pairs,
-            methods,
-            args.thresholds,
-            group=group,
-            progress=bar.update,
-            threshold_px=args.ransac_px,
-        )
+    res: dict = {}
+    used = (nums, truth, skipped, lost)
+    try:
+        with _bar(len(methods) * len(pairs), args.quiet, "pose") as bar:
+            pose_benchmark(
+                pairs,
+                methods,
+                args.thresholds,
+                group=group,
+                progress=bar.update,
+                threshold_px=args.ransac_px,
+                results=res,
+            )
+    except KeyboardInterrupt as exc:
+        stop = _stopped(exc, res, methods, len(pairs))
+        _pose_report(args, out, res, used, stop)
+        _say_kept(args, out, stop)
+        raise
+    return _pose_report(args, out, res, used)
+
+
+def _pose_report(args, out: Path, res: dict, used: tuple, stop=None) -> str:
+    """results.md, results.json and the plots of ``eval pose``; ``used``: (frame numbers,
+    description of the truth, frames skipped as unreadable, names of the pairs they cost);
+    ``stop``: the :func:`_stopped` record of an interrupted run."""
+    from ride_vo.eval.report import (
+        md_table,
+        plot_pose_by,
+        plot_pose_cdf,
+        plot_pose_groups,
+        pose_by,
+        pose_pivot,
+        write_json,
+    )
+
+    nums, truth, skipped, lost = used
     th = [float(t) for t in args.thresholds]
+    payload = {
+        "experiment": "pose",
+        **_status(stop),
+        "pairs": args.pairs,
+        "data": list(args.data),
+        "frames": nums,
+        "thresholds": th,
+        "skipped_frames": skipped,
+        "skipped_pairs": lost,
+        "results": res,
+    }
+    write_json(out / "results.json", payload)  # first: it survives a stop while plotting
     heads = ["method"] + [f"AUC@{t:g}" for t in th] + ["detected", "matched", "failures", "pairs"]
 
     def row(name, r):
@@ -601,7 +686,8 @@ def _pose(args, out: Path) -> str:
 
     md = _header(
         f"Relative pose ({args.pairs} pairs)",
-        [
+        (stop["lines"] if stop else [])
+        + [
             _match_desc(args),
             f"data: {', '.join(args.data)}, {len(nums)} frames"
             + (f" ({nums[0]}..{nums[-1]})" if nums else ""),
@@ -609,10 +695,11 @@ def _pose(args, out: Path) -> str:
             "pose: essential matrix, OpenCV MAGSAC++ "
             f"({args.ransac_px:g} px), error = max(rotation, translation direction)",
             "AUC as a fraction of 1 (the paper's Table I prints percent)",
-        ],
+        ]
+        + _skipped_lines(skipped, lost),
     )
-    md += md_table(heads, [row(k, v) for k, v in res.items()])
-    groups = list(next(iter(res.values()))["groups"])
+    md += md_table(heads, [row(_row_label(k, v), v) for k, v in res.items()])
+    groups = list(dict.fromkeys(g for v in res.values() for g in v["groups"]))
     if len(groups) > 1:
         for key in ("roll", "gap"):
             for t in th:
@@ -622,7 +709,12 @@ def _pose(args, out: Path) -> str:
         md += "\n## Per group\n\n"
         md += md_table(
             ["method", "group"] + heads[1:],
-            [[k, g] + row(k, v["groups"][g])[1:] for k, v in res.items() for g in groups],
+            [
+                [_row_label(k, v), g] + row(k, v["groups"][g])[1:]
+                for k, v in res.items()
+                for g in groups
+                if g in v["groups"]  # a method stopped part way may lack some groups
+            ],
         )
         mid = th[min(1, len(th) - 1)]
         plotted = False
@@ -634,22 +726,16 @@ def _pose(args, out: Path) -> str:
         if not plotted:
             plot_pose_groups(res, out / "auc_per_group.png", "pair group", thr=mid)
             md += "\n![AUC per group](auc_per_group.png)\n"
-    plot_pose_cdf(res, out / "pose_error_cdf.png", max_deg=max(th))
-    md += "\n![pose error CDF](pose_error_cdf.png)\n"
-    payload = {
-        "experiment": "pose",
-        "pairs": args.pairs,
-        "data": list(args.data),
-        "frames": nums,
-        "thresholds": th,
-        "results": res,
-    }
-    return _finish(out, md, payload)
+    if res:
+        plot_pose_cdf(res, out / "pose_error_cdf.png", max_deg=max(th))
+        md += "\n![pose error CDF](pose_error_cdf.png)\n"
+    (out / "results.md").write_text(md)
+    return md
 
 
 def _pose_pairs(args, data: str):
-    """(pairs, frame numbers used, description of the truth, why there is no pair or None)
-    of one data folder."""
+    """(pairs, frame numbers used, description of the truth, why there is no pair or None,
+    frames skipped as unreadable, names of the pairs they cost) of one data folder."""
     from ride_vo.datasets.base import Frame
     from ride_vo.errors import InputError
     from ride_vo.eval.data import open_eval_sequence, parse_range
@@ -661,17 +747,20 @@ def _pose_pairs(args, data: str):
     if args.pairs == "stereo":
         if not calib.is_stereo:
             raise InputError(f"{data}: stereo pairs need a stereo calibration")
-        frames = (Frame(n, 0.0, seq.left(n), seq.right(n)) for n in nums)
+        frames = (Frame(n, 0.0, f.left, f.right) for n in nums if (f := seq.read(n)))
         pairs = stereo_pairs(frames, calib)
-        reason = None if pairs else "no frame has a right image"
-        return pairs, nums, "stereo calibration (left -> right)", reason
+        skipped = _skipped_frames(seq, nums)
+        lost = [f"stereo-{s['frame']}" for s in skipped]
+        reason = None
+        if not pairs:
+            reason = _unreadable(skipped, nums) or "no frame has a right image"
+        return pairs, nums, "stereo calibration (left -> right)", reason, skipped, lost
     if args.pairs == "keyframe":
         w, h = parse_size(args.size, "--size")
-        pos = [seq.numbers.index(n) for n in nums]
         with_depth, with_pose = set(), set()
 
         def load(i):
-            f = seq.seq[pos[i]]
+            f = seq.read(nums[i])  # None (unreadable): no depth, no pose, left out
             if getattr(f, "depth_mm", None) is not None:
                 with_depth.add(i)
             if getattr(f, "T_wc", None) is not None:
@@ -680,18 +769,19 @@ def _pose_pairs(args, data: str):
 
         pairs = keyframe_pairs(
             load,
-            len(pos),
+            len(nums),
             calib.K_left,
             calib.D_left,
             every=args.every,
             size=(w, h),
             name=f"{Path(data).name}:",
         )
+        skipped = _skipped_frames(seq, nums)
         both = len(with_depth & with_pose)
         if both < 2:
-            reason = (
+            reason = _unreadable(skipped, nums) or (
                 f"keyframe pairs need per-frame depth and poses: {len(with_depth)} of "
-                f"{len(pos)} frames have depth, {len(with_pose)} a pose"
+                f"{len(nums)} frames have depth, {len(with_pose)} a pose"
             )
         else:
             reason = (
@@ -699,10 +789,11 @@ def _pose_pairs(args, data: str):
                 f"(every {args.every}-th frame as the first)"
             )
         truth = "frame poses; pairs by point-cloud overlap 40-95% (paper)"
-        return pairs, nums, truth, None if pairs else reason
+        return pairs, nums, truth, None if pairs else reason, skipped, []
     if not seq.poses:
         raise InputError(f"{data}: temporal pairs need ground-truth poses (--gt FILE)")
-    imgs = [seq.left(n) for n in nums]
+    imgs = [_gray(f.left) if (f := seq.read(n)) else None for n in nums]
+    lost: list[str] = []
     pairs = temporal_pairs(
         imgs,
         [seq.poses.get(n) for n in nums],
@@ -711,15 +802,98 @@ def _pose_pairs(args, data: str):
         gaps=args.gaps,
         names=[str(n) for n in nums],
         step=args.step,
+        unreadable=lost,
     )
+    skipped = _skipped_frames(seq, nums)
     reason = None
     if not pairs:
         posed = sum(seq.poses.get(n) is not None for n in nums)
-        reason = (
+        reason = _unreadable(skipped, nums) or (
             f"{posed} of {len(nums)} frames have a ground-truth pose; a pair needs two posed "
             f"frames --gaps {' '.join(str(g) for g in args.gaps)} apart"
         )
-    return pairs, nums, f"ground-truth poses ({args.gt or 'the sequence'})", reason
+        if lost:
+            reason += f" ({len(lost)} such pairs left out: {len(skipped)} frames unreadable)"
+    truth = f"ground-truth poses ({args.gt or 'the sequence'})"
+    return pairs, nums, truth, reason, skipped, lost
+
+
+# ---- frames left out, interruptions -----------------------------------------------------
+
+
+def _gray(img):
+    import cv2
+
+    return img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+
+
+def _skipped_frames(seq, nums: list[int]) -> list[dict]:
+    """The frames of ``nums`` that ``seq`` could not read: ``{"frame", "reason"}``."""
+    return [{"frame": n, "reason": seq.skipped[n]} for n in nums if n in seq.skipped]
+
+
+def _unreadable(skipped: list[dict], nums: list[int]) -> str | None:
+    """Why nothing is left when every frame of ``nums`` is unreadable, else None."""
+    if not skipped or len(skipped) < len(nums):
+        return None
+    first = skipped[0]
+    return f"all {len(nums)} frames unreadable (frame {first['frame']}: {first['reason']})"
+
+
+def _skipped_lines(skipped: list[dict], lost: list[str] | None = None) -> list[str]:
+    """The report's header line on the frames left out as unreadable."""
+    if not skipped:
+        return []
+    shown = "; ".join(f"frame {s['frame']}: {s['reason']}" for s in skipped[:5])
+    more = f"; {len(skipped) - 5} more" if len(skipped) > 5 else ""
+    cost = f", pairs left out with them: {len(lost)}" if lost else ""
+    return [f"unreadable frames skipped: {len(skipped)}{cost} ({shown}{more})"]
+
+
+def _stopped(exc: KeyboardInterrupt, res: dict, methods: list, total: int) -> dict:
+    """What a benchmark stopped by Ctrl-C or SIGTERM (``exc``) keeps in ``res``: its
+    status fields for results.json and its lines for the header of results.md."""
+    from ride_vo.cli import Terminated
+
+    by = "SIGTERM" if isinstance(exc, Terminated) else "Ctrl-C (SIGINT)"
+    done = [k for k, v in res.items() if v["complete"]]
+    partial = {k: len(v["pairs"]) for k, v in res.items() if not v["complete"]}
+    not_run = [m.label for m in methods if m.label not in res]
+    lines = [
+        f"**status: interrupted** by {by}: {len(done)} of {len(methods)} methods finished"
+        + (f" ({', '.join(done)})" if done else "")
+    ]
+    if partial:
+        lines.append(
+            "stopped part way, rows marked (partial): "
+            + ", ".join(f"{k} after {n} of {total} pairs" for k, n in partial.items())
+        )
+    if not_run:
+        lines.append(f"not run: {', '.join(not_run)}")
+    fields = {"status": "interrupted", "stopped_by": by, "finished": done}
+    fields.update({"partial": partial, "not_run": not_run})
+    return {"fields": fields, "lines": lines}
+
+
+def _status(stop: dict | None) -> dict:
+    """The status fields of results.json: complete, or those of an interruption."""
+    return stop["fields"] if stop else {"status": "complete"}
+
+
+def _row_label(label: str, result: dict) -> str:
+    return label if result.get("complete", True) else f"{label} (partial)"
+
+
+def _say_kept(args, out: Path, stop: dict) -> None:
+    f = stop["fields"]
+    kept = ", ".join(f["finished"]) or "no method"
+    partial = ", ".join(f"{k} ({n} pairs)" for k, n in f["partial"].items())
+    print(
+        f"ride-vo eval {args.eval_action}: stopped by {f['stopped_by']}; {out}/results.md and "
+        f"results.json keep what was done: finished {kept}"
+        + (f"; partial {partial}" if partial else ""),
+        file=sys.stderr,
+    )
 
 
 # ---- tracking ---------------------------------------------------------------------------

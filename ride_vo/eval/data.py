@@ -27,21 +27,35 @@ def _gray(img: np.ndarray | None) -> np.ndarray | None:
 
 @dataclass
 class EvalSequence:
-    """Frames by number: ``left(n)``/``right(n)`` uint8 grayscale, ``poses[n]`` T_wc mm."""
+    """Frames by number: ``left(n)``/``right(n)`` uint8 grayscale, ``poses[n]`` T_wc mm.
+
+    ``read(n)`` is the frame or None when its images cannot be read, the reason then in
+    ``skipped[n]``: the experiments leave such a frame out (a single bad frame is not
+    fatal) and say so in their results."""
 
     path: Path
     seq: Sequence
     numbers: list[int]
     poses: dict[int, np.ndarray] = field(default_factory=dict)
+    skipped: dict[int, str] = field(default_factory=dict)  # frame number -> why unreadable
 
     @property
     def calibration(self) -> StereoCalibration:
         return self.seq.calibration
 
-    def frame(self, n: int):
+    def read(self, n: int):
+        """Frame ``n`` (a :class:`~ride_vo.datasets.base.Frame`), or None when its images
+        cannot be read (the reader has warned; the reason goes to ``skipped``)."""
         f = self.seq[self.numbers.index(n)]
         if f.left is None:
-            raise InputError(f"{self.path}: frame {n} unreadable: {f.meta.get('error')}")
+            self.skipped[n] = str(f.meta.get("error") or "unreadable")
+            return None
+        return f
+
+    def frame(self, n: int):
+        f = self.read(n)
+        if f is None:
+            raise InputError(f"{self.path}: frame {n} unreadable: {self.skipped[n]}")
         return f
 
     def left(self, n: int) -> np.ndarray:

@@ -171,7 +171,9 @@ def trajectory_errors(
     associated by nearest timestamp within ``max_diff_s``. ``align``: Umeyama alignment of
     the estimate onto the ground truth, SE(3), or Sim(3) when ``correct_scale`` (monocular).
     Returns ATE translation statistics (mm), RPE translation (mm) and rotation (deg) over
-    ``rpe_delta`` frames, the number of associated poses and the Sim(3) scale.
+    ``rpe_delta`` frames, the number of associated poses and the Sim(3) scale; an
+    InputError (naming both time ranges) when fewer than two poses associate, or when no
+    two associated poses are ``rpe_delta`` apart.
     Also returns the aligned estimate (``aligned_est_mm``) and the associated ground
     truth (``gt_mm``) and their timestamps for plotting.
     """
@@ -179,16 +181,24 @@ def trajectory_errors(
 
     from evo.core import metrics, sync
 
+    from ride_vo.errors import InputError
+
     est = _to_evo(stamps_est, T_est_mm, "estimate")
     gt = _to_evo(stamps_gt, T_gt_mm, "ground truth")
-    gt_a, est_a = sync.associate_trajectories(gt, est, max_diff=max_diff_s)
-    n = gt_a.num_poses
+    try:
+        gt_a, est_a = sync.associate_trajectories(gt, est, max_diff=max_diff_s)
+        n = gt_a.num_poses
+    except sync.SyncException:  # not one timestamp in common
+        n = 0
     if n < 2:
-        from ride_vo.errors import InputError
-
         raise InputError(
             f"only {n} poses share timestamps (within {max_diff_s} s) between estimate "
-            "and ground truth"
+            f"({_time_range(stamps_est)}) and ground truth ({_time_range(stamps_gt)})"
+        )
+    if n <= rpe_delta:
+        raise InputError(
+            f"RPE step {rpe_delta} frames (--rpe-delta): only {n} poses are associated, so "
+            f"no two are {rpe_delta} apart; the step must be {n - 1} or less"
         )
     est_aligned = copy.deepcopy(est_a)
     scale = 1.0
@@ -198,8 +208,6 @@ def trajectory_errors(
         try:
             _, _, scale = est_aligned.align(gt_a, correct_scale=correct_scale)
         except GeometryException as e:
-            from ride_vo.errors import InputError
-
             raise InputError(
                 f"cannot align the trajectories ({e}): positions are degenerate "
                 "(too few or collinear); `ride-vo eval traj --align none` scores them unaligned"
@@ -213,18 +221,23 @@ def trajectory_errors(
         "scale": float(scale),
         "ate_mm": ate,
     }
-    if n > rpe_delta:
-        rpe_t = metrics.RPE(metrics.PoseRelation.translation_part, delta=rpe_delta)
-        rpe_t.process_data((gt_a, est_aligned))
-        rpe_r = metrics.RPE(metrics.PoseRelation.rotation_angle_deg, delta=rpe_delta)
-        rpe_r.process_data((gt_a, est_aligned))
-        out["rpe_delta_frames"] = int(rpe_delta)
-        out["rpe_trans_mm"] = {k: float(v) * 1e3 for k, v in rpe_t.get_all_statistics().items()}
-        out["rpe_rot_deg"] = {k: float(v) for k, v in rpe_r.get_all_statistics().items()}
+    rpe_t = metrics.RPE(metrics.PoseRelation.translation_part, delta=rpe_delta)
+    rpe_t.process_data((gt_a, est_aligned))
+    rpe_r = metrics.RPE(metrics.PoseRelation.rotation_angle_deg, delta=rpe_delta)
+    rpe_r.process_data((gt_a, est_aligned))
+    out["rpe_delta_frames"] = int(rpe_delta)
+    out["rpe_trans_mm"] = {k: float(v) * 1e3 for k, v in rpe_t.get_all_statistics().items()}
+    out["rpe_rot_deg"] = {k: float(v) for k, v in rpe_r.get_all_statistics().items()}
     out["stamps"] = np.asarray(gt_a.timestamps)
     out["gt_mm"] = np.array([P * _mm_scale() for P in gt_a.poses_se3])
     out["aligned_est_mm"] = np.array([P * _mm_scale() for P in est_aligned.poses_se3])
     return out
+
+
+def _time_range(stamps: np.ndarray) -> str:
+    """``"12 poses, 0.000..2.200 s"`` of a trajectory's timestamps."""
+    t = np.asarray(stamps, np.float64)
+    return f"{len(t)} poses, {t.min():.3f}..{t.max():.3f} s" if len(t) else "no poses"
 
 
 def _mm_scale() -> np.ndarray:

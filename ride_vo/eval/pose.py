@@ -145,10 +145,13 @@ def temporal_pairs(
     gaps: Iterable[int] = DEFAULT_GAPS,
     names: Sequence[str] | None = None,
     step: int = 1,
+    unreadable: list[str] | None = None,
 ) -> list[PosePair]:
     """Pairs (i, i + gap) of one camera with their truth from ``T_wc`` poses (mm).
 
-    ``step``: take every ``step``-th start frame. Frames whose pose is None are skipped.
+    ``step``: take every ``step``-th start frame. Frames whose pose is None are skipped;
+    so are those whose image is None (unreadable): the names of the pairs they cost are
+    appended to ``unreadable`` when it is given.
     """
     D = np.zeros(5) if D is None else np.asarray(D, float).ravel()
     names = names or [str(i) for i in range(len(images))]
@@ -157,6 +160,10 @@ def temporal_pairs(
         for i in range(0, len(images) - g, step):
             j = i + g
             if poses[i] is None or poses[j] is None:
+                continue
+            if images[i] is None or images[j] is None:
+                if unreadable is not None:
+                    unreadable.append(f"gap{g}-{names[i]}-{names[j]}")
                 continue
             R, t = relative_from_poses(poses[i], poses[j])
             out.append(
@@ -376,14 +383,48 @@ def pose_benchmark(
     group: Callable[[PosePair], str] | None = None,
     progress: Callable[[int], None] | None = None,
     threshold_px: float = 1.0,
+    results: dict | None = None,
 ) -> dict:
     """Pose AUC of every method over the pairs, optionally per group (e.g. roll angle).
 
     Returns ``{label: {"auc": {thr: v}, "groups": {g: {"auc":..,"n":..}}, "mean_detected",
-    "mean_matched", "failures", "n_pairs", "pairs": [...]}}``.
+    "mean_matched", "failures", "n_pairs", "complete", "pairs": [...]}}``.
+
+    The methods run one after the other over all pairs (those that share features
+    together, :func:`feature_groups`). ``results``, when given, is that dict filled in
+    place: a method's entry lands when its last pair is done, so a caller that catches
+    KeyboardInterrupt (Ctrl-C, SIGTERM) keeps the finished methods; the ones it stopped
+    have an entry over the pairs they completed, with ``"complete": False``.
     """
     thresholds = [float(t) for t in thresholds]
-    rows: dict[str, list[dict]] = {m.label: [] for m in methods}
+    out = {} if results is None else results
+    for ms in feature_groups(methods):
+        rows: dict[str, list[dict]] = {m.label: [] for m in ms}
+        try:
+            _pose_rows(pairs, ms, rows, group, progress, threshold_px)
+        except KeyboardInterrupt:
+            out.update({k: _pose_result(rs, thresholds, False) for k, rs in rows.items() if rs})
+            raise
+        out.update({k: _pose_result(rs, thresholds, True) for k, rs in rows.items()})
+    ordered = {m.label: out.pop(m.label) for m in methods}
+    out.update(ordered)  # in the order given
+    return out
+
+
+def feature_groups(methods: Sequence) -> list[list]:
+    """``methods`` in groups that share their features: one extractor (``sift:mnn`` and
+    ``sift:ratio``), or the alignment modes of one learned extractor (one NetworkCache);
+    groups in the order of their first method."""
+    groups: dict[object, list] = {}
+    for m in methods:
+        cache = (getattr(m, "options", None) or {}).get("network_cache")
+        key = ("network", id(cache)) if cache is not None else extractor_key(m)
+        groups.setdefault(key, []).append(m)
+    return list(groups.values())
+
+
+def _pose_rows(pairs, methods, rows, group, progress, threshold_px) -> None:
+    """Each pair's result for each of ``methods`` (one feature group) into ``rows``."""
     cache: dict[tuple, object] = {}
     for p in pairs:
         # features are shared by methods with the same extractor (sift:mnn / sift:ratio)
@@ -409,16 +450,17 @@ def pose_benchmark(
             )
             if progress:
                 progress(1)
-    out = {}
-    for label, rs in rows.items():
-        res = _summarise(rs, thresholds)
-        res["groups"] = {
-            g: _summarise([r for r in rs if r["group"] == g], thresholds)
-            for g in dict.fromkeys(r["group"] for r in rs)
-        }
-        res["pairs"] = rs
-        out[label] = res
-    return out
+
+
+def _pose_result(rows: list[dict], thresholds: list[float], complete: bool) -> dict:
+    res = _summarise(rows, thresholds)
+    res["groups"] = {
+        g: _summarise([r for r in rows if r["group"] == g], thresholds)
+        for g in dict.fromkeys(r["group"] for r in rows)
+    }
+    res["complete"] = complete
+    res["pairs"] = rows
+    return res
 
 
 def _cached(cache: dict, m, image: np.ndarray):

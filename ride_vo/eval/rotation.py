@@ -144,6 +144,7 @@ def rotation_benchmark(
     angles: Iterable[float] = DEFAULT_ANGLES,
     eps: Iterable[float] = DEFAULT_MMA_EPS,
     progress: Callable[[int], None] | None = None,
+    results: dict | None = None,
 ) -> dict:
     """MMA of every method over every (image, angle) pair.
 
@@ -151,14 +152,38 @@ def rotation_benchmark(
     ``match(f0, f1) -> (M, 2)`` (see :mod:`ride_vo.eval.methods`). ``progress(n)`` is
     called after each pair. Returns ``{label: {"mma": {eps: v}, "per_angle": {angle:
     {eps: v}}, "by_offset": {group: ...}, "mean_keypoints": .., "mean_matches": ..,
-    "pairs": [...]}}``; ``by_offset`` pools the pairs by their angle's distance to the
-    nearest multiple of 45 degrees (:func:`group_by_offset`).
+    "complete": .., "pairs": [...]}}``; ``by_offset`` pools the pairs by their angle's
+    distance to the nearest multiple of 45 degrees (:func:`group_by_offset`).
+
+    The methods run one after the other over all pairs (those sharing features together,
+    :func:`ride_vo.eval.pose.feature_groups`); ``results``, when given, is filled in place
+    as each method finishes, so a caller that catches KeyboardInterrupt (Ctrl-C, SIGTERM)
+    keeps the finished methods; the ones it stopped have an entry over the pairs they
+    completed, with ``"complete": False``.
     """
     angles = [float(a) for a in angles]
     eps = [float(e) for e in eps]
+    from ride_vo.eval.pose import feature_groups
+
+    out = {} if results is None else results
+    for ms in feature_groups(methods):
+        pairs_of: dict[str, list[dict]] = {m.label: [] for m in ms}
+        try:
+            _rotation_pairs(images, ms, angles, eps, pairs_of, progress)
+        except KeyboardInterrupt:
+            out.update({k: _rotation_result(ps, eps, False) for k, ps in pairs_of.items() if ps})
+            raise
+        out.update({k: _rotation_result(ps, eps, True, angles) for k, ps in pairs_of.items()})
+    ordered = {m.label: out.pop(m.label) for m in methods}
+    out.update(ordered)  # in the order given
+    return out
+
+
+def _rotation_pairs(images, methods, angles, eps, pairs_of, progress) -> None:
+    """Each (image, angle) pair's result for each of ``methods`` (one feature group) into
+    ``pairs_of``."""
     from ride_vo.eval.pose import extractor_key
 
-    pairs_of: dict[str, list[dict]] = {m.label: [] for m in methods}
     for name, img in images:
         gray = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
         src: dict[str, object] = {}
@@ -185,20 +210,26 @@ def rotation_benchmark(
                 )
                 if progress:
                     progress(1)
-    out: dict = {}
-    for m in methods:
-        pairs = pairs_of[m.label]
-        per_angle = {
-            a: mean_matching_accuracy([p["mma"] for p in pairs if p["angle"] == a]) for a in angles
-        }
-        out[m.label] = {
-            "mma": mean_matching_accuracy([p["mma"] for p in pairs]),
-            "per_angle": per_angle,
-            "by_offset": group_by_offset(pairs, eps),
-            "mean_keypoints": float(np.mean([np.mean(p["keypoints"]) for p in pairs]))
-            if pairs
-            else 0.0,
-            "mean_matches": float(np.mean([p["matches"] for p in pairs])) if pairs else 0.0,
-            "pairs": pairs,
-        }
-    return out
+
+
+def _rotation_result(
+    pairs: list[dict], eps: list[float], complete: bool, angles: list[float] | None = None
+) -> dict:
+    """One method's entry of :func:`rotation_benchmark` (``angles``: the per-angle keys,
+    default those of ``pairs``)."""
+    if angles is None:
+        angles = list(dict.fromkeys(p["angle"] for p in pairs))
+    per_angle = {
+        a: mean_matching_accuracy([p["mma"] for p in pairs if p["angle"] == a]) for a in angles
+    }
+    return {
+        "mma": mean_matching_accuracy([p["mma"] for p in pairs]),
+        "per_angle": per_angle,
+        "by_offset": group_by_offset(pairs, eps),
+        "mean_keypoints": float(np.mean([np.mean(p["keypoints"]) for p in pairs]))
+        if pairs
+        else 0.0,
+        "mean_matches": float(np.mean([p["matches"] for p in pairs])) if pairs else 0.0,
+        "complete": complete,
+        "pairs": pairs,
+    }

@@ -2,7 +2,8 @@
 
 Inputs (:func:`load_trajectory`): a TUM file (metres, or mm when its header says
 ``unit: mm`` or its stem ends in ``_mm``), a ``ride-vo run`` output folder (its
-``trajectory.txt``, metres), or a sequence folder that holds ground truth (through
+``trajectory.txt``, metres; a run folder without one is an InputError saying so), or a
+sequence folder that holds ground truth (through
 :func:`ride_vo.datasets.open_sequence`). Poses are camera-to-world ``T_wc`` in mm.
 """
 
@@ -40,13 +41,27 @@ def load_trajectory(
         return Trajectory(gt.timestamps, gt.T_wc, f"TUM file {path}")
     lead = f"{role} " if role else ""
     if path.is_dir():
-        from ride_vo.outputs import TRAJECTORY
+        from ride_vo.outputs import KEYFRAMES, RECORDING, SUMMARY, TRAJECTORY
 
         if (path / TRAJECTORY).is_file():
             gt = read_ground_truth(path / TRAJECTORY, unit_mm, role)
             return Trajectory(gt.timestamps, gt.T_wc, f"run output {path / TRAJECTORY}")
-        from ride_vo.datasets import open_sequence
+        run_files = [n for n in (SUMMARY, KEYFRAMES, RECORDING) if (path / n).is_file()]
+        if run_files:  # a `ride-vo run` output folder, not a sequence
+            raise InputError(
+                f"{lead}{path}: a `ride-vo run` output folder ({', '.join(run_files)}) "
+                f"without {TRAJECTORY}: the run wrote no trajectory (stopped before its "
+                "first pose, or the file was removed)"
+            )
+        from ride_vo.datasets import detect_format, open_sequence
 
+        try:
+            detect_format(path)
+        except InputError as exc:
+            raise InputError(
+                f"{lead}{path}: no {TRAJECTORY} in it (what a `ride-vo run` output folder "
+                f"holds), nor a sequence with ground truth: {exc}"
+            ) from None
         seq = open_sequence(path)
         got = seq.ground_truth()
         if got is None:
