@@ -116,3 +116,14 @@ def test_ground_truth_that_is_a_folder_says_so(tmp_path, capsys):
     rc = main(["run", str(root), "--ground-truth", str(tmp_path), "-o", str(tmp_path / "o")])
     err = capsys.readouterr().err
     assert rc == 2 and "a folder, not a TUM trajectory file" in err and "Traceback" not in err
+
+
+def test_accuracy_without_shared_timestamps_is_a_plain_message():
+    import numpy as np
+
+    from ride_vo.tracking.report import trajectory_accuracy
+
+    T = np.stack([np.eye(4)] * 3)
+    acc = trajectory_accuracy(np.arange(3.0), T, np.arange(3.0) + 10.0, T)
+    assert acc is not None and "only 0 poses share timestamps" in acc["error"]
+    assert "Error" not in acc["error"] and "Exception" not in acc["error"]  # no class names

@@ -8,6 +8,8 @@ from typing import Any
 
 import numpy as np
 
+from ride_vo.errors import RideVOError
+
 
 def trajectory_accuracy(
     stamps: np.ndarray, poses: np.ndarray, gt_stamps: np.ndarray, gt_poses: np.ndarray
@@ -21,7 +23,9 @@ def trajectory_accuracy(
     try:
         se3 = trajectory_errors(stamps, poses, gt_stamps, gt_poses, align=True, correct_scale=False)
         sim3 = trajectory_errors(stamps, poses, gt_stamps, gt_poses, align=True, correct_scale=True)
-    except Exception as e:  # evo's GeometryException on degenerate paths, association errors
+    except RideVOError as e:  # no shared timestamps, too few poses: the message says it
+        return {"error": str(e)}
+    except Exception as e:  # evo's GeometryException on degenerate paths
         return {"error": f"{type(e).__name__}: {e}"}
     gt = se3["gt_mm"]
     steps = np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1)
