@@ -10,6 +10,11 @@ the unit vectors, sqrt(2 - 2 cos), in [0, 2]. uint8 descriptors are packed bit s
 (ORB, AKAZE) compared by Hamming distance in bits. Dual-softmax on binary descriptors uses
 the cosine of their +-1 bit vectors, 1 - 2 * hamming / bits.
 
+Bad arguments (descriptor arrays that are not (N, D) numbers, mismatched descriptor
+sizes or types, an unknown method or option, a non-numeric or out-of-range setting, match
+indices outside the keypoints) raise :class:`MatchInputError`: an
+:class:`ride_vo.errors.InputError` (the CLI's one-line message) that is also a ValueError.
+
 Memory is bounded: the N0 x N1 score matrix is never formed; rows are processed in blocks
 of about ``block_elements`` (default 2**23, ~32 MB of float32 per block), so 10000 x 10000
 runs in a few hundred MB at most. Binary descriptors are compared exactly by
@@ -19,6 +24,8 @@ as numpy's argmax does).
 
 from __future__ import annotations
 
+import inspect
+import math
 from collections.abc import Iterator
 from typing import Any
 
@@ -26,6 +33,7 @@ import cv2
 import numpy as np
 
 from ride_vo import hamming
+from ride_vo.errors import InputError
 from ride_vo.features.base import Features
 
 METHODS = ("mnn", "ratio", "dual_softmax")
@@ -37,6 +45,7 @@ HAMMING_BLOCK_ELEMENTS = 1 << 20
 
 __all__ = [
     "METHODS",
+    "MatchInputError",
     "gms_filter",
     "match",
     "match_dual_softmax",
@@ -53,11 +62,66 @@ __all__ = [
 SILK_DESCRIPTOR_SCALE = 1.41
 
 
+class MatchInputError(InputError, ValueError):
+    """Bad arguments to a matcher: an InputError (the CLI says it in one line, exit 2) that
+    is also the ValueError these errors were before."""
+
+
 def _descriptors(f: Features | np.ndarray) -> np.ndarray:
     d = f.descriptors if isinstance(f, Features) else np.asarray(f)
+    if d.dtype.kind not in "biuf":
+        raise MatchInputError(
+            f"descriptors must be a Features or an (N, D) array of numbers, got {_what(f)}"
+        )
     if d.ndim != 2:
-        raise ValueError(f"descriptors must be (N, D), got shape {d.shape}")
+        raise MatchInputError(f"descriptors must be (N, D), got shape {d.shape}")
     return d
+
+
+def _what(x: object) -> str:
+    if isinstance(x, np.ndarray):
+        return f"a {x.dtype} array of shape {x.shape}"
+    return type(x).__name__
+
+
+def _number(name: str, value: object, positive: bool = False) -> float:
+    """``value`` as a float; a MatchInputError naming ``name`` when it is not a finite real
+    number (or, with ``positive``, not > 0)."""
+    ok = isinstance(value, int | float | np.integer | np.floating) and not isinstance(
+        value, bool | np.bool_
+    )
+    if not ok or not math.isfinite(value) or (positive and value <= 0):
+        want = "a number > 0" if positive else "a finite number"
+        raise MatchInputError(f"{name}: must be {want}, got {value!r}")
+    return float(value)
+
+
+def _features(f: object, name: str, what: str) -> Features:
+    if not isinstance(f, Features):
+        raise MatchInputError(
+            f"{what}: {name} must be a Features (keypoints and image size), got {_what(f)}"
+        )
+    return f
+
+
+def _check_matches(matches: object, n0: int, n1: int) -> np.ndarray:
+    """``matches`` as (M, 2) int64 after checking it is that: integers, 0 <= i < n0 and
+    0 <= j < n1 (n0, n1 the keypoints of each side); a MatchInputError otherwise."""
+    m = np.asarray(matches)
+    if m.size == 0:
+        return np.zeros((0, 2), np.int64)
+    if m.ndim != 2 or m.shape[1] != 2:
+        raise MatchInputError(f"matches must be an (M, 2) array of indices, got shape {m.shape}")
+    if m.dtype.kind not in "iu":
+        raise MatchInputError(f"matches must be integer indices, got {m.dtype}")
+    for side, col, n in ((0, m[:, 0], n0), (1, m[:, 1], n1)):
+        lo, hi = int(col.min()), int(col.max())
+        if lo < 0 or hi >= n:
+            bad = lo if lo < 0 else hi
+            raise MatchInputError(
+                f"matches: index {bad} of f{side} is outside its {n} keypoints (0..{n - 1})"
+            )
+    return m.astype(np.int64, copy=False)
 
 
 class _Metric:
@@ -69,10 +133,10 @@ class _Metric:
 
     def __init__(self, d0: np.ndarray, d1: np.ndarray) -> None:
         if d0.shape[1] != d1.shape[1]:
-            raise ValueError(f"descriptor sizes differ: {d0.shape[1]} vs {d1.shape[1]}")
+            raise MatchInputError(f"descriptor sizes differ: {d0.shape[1]} vs {d1.shape[1]}")
         b0, b1 = d0.dtype == np.uint8, d1.dtype == np.uint8
         if b0 != b1:
-            raise ValueError(f"cannot match {d0.dtype} descriptors against {d1.dtype}")
+            raise MatchInputError(f"cannot match {d0.dtype} descriptors against {d1.dtype}")
         self.binary = b0
         if self.binary:
             self.bits = 8 * d0.shape[1]
@@ -204,6 +268,8 @@ def match_mnn(
     """Mutual nearest neighbours; optional ``max_distance`` (Hamming bits for binary,
     Euclidean distance of unit vectors for float). Scores: the distances."""
     d0, d1 = _descriptors(f0), _descriptors(f1)
+    if max_distance is not None:
+        max_distance = _number("max_distance", max_distance)
     if _is_binary(d0, d1) and len(d0) and len(d1):
         # exact Hamming (ride_vo.hamming), the same pairs as the float path
         I, D, col_arg = _hamming_knn(d0, d1, 1, columns=True, block_elements=block_elements)
@@ -241,6 +307,9 @@ def match_ratio(
     candidate only, d2 is infinite. ``mutual=True`` also requires nn(nn(i)) = i.
     Scores: the ratios d1 / d2."""
     d0_, d1_ = _descriptors(f0), _descriptors(f1)
+    ratio = _number("ratio", ratio, positive=True)
+    if max_distance is not None:
+        max_distance = _number("max_distance", max_distance)
     if _is_binary(d0_, d1_) and len(d0_) and len(d1_):
         # the mutual check's reverse pass comes from the same distances
         idx, dist, *col = _hamming_knn(d0_, d1_, 2, columns=mutual, block_elements=block_elements)
@@ -311,15 +380,14 @@ def match_dual_softmax(
     the first gives the row and column log-sum-exps, the second
     log P = 2 S / t - lse_row[i] - lse_col[j] and its row / column argmax. Scores: P of the kept pairs.
     """
-    if temperature <= 0:
-        raise ValueError(f"temperature must be > 0, got {temperature}")
+    temperature = _number("temperature", temperature, positive=True)
+    threshold = _number("threshold", threshold)
+    descriptor_scale = _number("descriptor_scale", descriptor_scale, positive=True)
     metric = _Metric(_descriptors(f0), _descriptors(f1))
     n0, n1 = metric.shape
     if n0 == 0 or n1 == 0:
         return _empty(return_scores)
-    if descriptor_scale <= 0:
-        raise ValueError(f"descriptor_scale must be > 0, got {descriptor_scale}")
-    inv_t = float(descriptor_scale) ** 2 / float(temperature)
+    inv_t = descriptor_scale**2 / temperature
     blocks = list(_blocks(n0, n1, block_elements))
     lse_row, lse_col = _dual_softmax_lse(metric, blocks, inv_t)
     row_arg = np.empty(n0, np.int64)
@@ -395,16 +463,29 @@ def match_ratio_guided(
     candidates; ``mutual=True`` asks that row i also be the nearest of f0's rows whose
     candidates include nn(i) (the relation is symmetric). Ties go to the lower index, as in
     the brute-force matchers. With cells larger than the image this is :func:`match_ratio`.
+    ``f0`` may be raw descriptors; ``f1`` needs its keypoints (a Features).
     """
     d0, d1 = _descriptors(f0), _descriptors(f1)
+    f1 = _features(f1, "f1", "match_ratio_guided")
     n0, n1 = len(d0), len(d1)
+    cell_px = _number("cell_px", cell_px, positive=True)
+    ratio = _number("ratio", ratio, positive=True)
+    pred = np.asarray(pred0)
+    if pred.shape != (n0, 2) or pred.dtype.kind not in "iuf":
+        raise MatchInputError(
+            f"pred0 must be ({n0}, 2) numbers, one predicted (x, y) per row of f0, "
+            f"got {_what(pred)}"
+        )
+    pred0 = pred.astype(np.float64)
     if n0 == 0 or n1 == 0:
         return _empty(return_scores)
-    pred0 = np.asarray(pred0, np.float64).reshape(n0, 2)
     ok0 = np.isfinite(pred0).all(1)
     c0 = np.full((n0, 2), np.iinfo(np.int32).min // 2, np.int64)
     c0[ok0] = np.floor(pred0[ok0] / cell_px).astype(np.int64)
-    c1 = np.floor(np.asarray(f1.keypoints, np.float64) / cell_px).astype(np.int64)
+    kp1 = np.asarray(f1.keypoints, np.float64)
+    ok1 = np.isfinite(kp1).all(1)
+    c1 = np.full((n1, 2), np.iinfo(np.int32).max // 2, np.int64)  # far from every c0
+    c1[ok1] = np.floor(kp1[ok1] / cell_px).astype(np.int64)
     near = _NearCells(d0, d1)
     nn = np.zeros(n0, np.int64)
     best = np.full(n0, np.inf, np.float32)
@@ -493,10 +574,17 @@ def match(
     dual_softmax (temperature=0.1, threshold=0.9); all take return_scores=False (then a
     tuple (matches, scores)) and block_elements (memory bound, elements per block).
     """
-    key = method.lower().replace("-", "_")
+    key = method.lower().replace("-", "_") if isinstance(method, str) else None
     if key not in _MATCHERS:
-        raise ValueError(f"unknown matching method {method!r}; choose from {', '.join(METHODS)}")
-    return _MATCHERS[key](f0, f1, **options)
+        raise MatchInputError(
+            f"unknown matching method {method!r}; choose from {', '.join(METHODS)}"
+        )
+    fn = _MATCHERS[key]
+    try:
+        inspect.signature(fn).bind(f0, f1, **options)
+    except TypeError as e:  # an option this method does not take
+        raise MatchInputError(f"matching method {key}: {e}") from None
+    return fn(f0, f1, **options)
 
 
 # ----------------------------------------------------------------------------- GMS
@@ -516,10 +604,13 @@ def gms_filter(
     Uses the keypoints and image sizes (``Features.image_size``) of f0 and f1. GMS needs
     many matches (thousands) to be meaningful; ``with_rotation`` / ``with_scale`` enable its
     rotation / scale grid hypotheses. Returns the kept rows of ``matches`` in their order.
+    ``matches`` must be (M, 2) integer indices into f0's and f1's keypoints (checked before
+    OpenCV sees them: it does not check them itself).
     """
-    import cv2
-
-    matches = np.asarray(matches, np.int64).reshape(-1, 2)
+    f0 = _features(f0, "f0", "gms_filter")
+    f1 = _features(f1, "f1", "gms_filter")
+    matches = _check_matches(matches, len(f0.keypoints), len(f1.keypoints))
+    threshold_factor = _number("threshold_factor", threshold_factor, positive=True)
     if len(matches) == 0:
         return matches
     kp0 = [cv2.KeyPoint(float(x), float(y), 1.0) for x, y in f0.keypoints]

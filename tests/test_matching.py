@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -297,3 +299,81 @@ def test_guided_ratio_only_looks_near_the_prediction() -> None:
     np.testing.assert_array_equal(m, [[0, 1]])
     # no prediction: no match
     assert len(match_ratio_guided(f0, f1, np.array([[np.nan, np.nan]]), 32, ratio=0.8)) == 0
+
+
+def test_bad_matcher_arguments_are_input_errors() -> None:
+    """Input-caused errors are InputErrors (the CLI's one-line message, exit 2), and still
+    ValueErrors for callers that caught those."""
+    from ride_vo.errors import InputError
+
+    a, b = random_float(5), random_binary(5)
+    with pytest.raises(InputError, match="sizes differ: 64 vs 32") as e:
+        match(a, random_float(5, d=32))
+    assert isinstance(e.value, ValueError)
+    with pytest.raises(InputError, match="choose from mnn, ratio"):
+        match(a, a, method=None)
+    with pytest.raises(InputError, match="bogus"):
+        match(a, a, "mnn", bogus=1)
+    with pytest.raises(InputError, match="ratio: must be a number > 0, got 'a'"):
+        match(a, a, "ratio", ratio="a")
+    with pytest.raises(InputError, match="ratio"):
+        match(b, b, "ratio", ratio=float("nan"))
+    with pytest.raises(InputError, match="temperature"):
+        match(a, a, "dual_softmax", temperature=0)
+    with pytest.raises(InputError, match="descriptor_scale"):
+        match(a[:0], a, "dual_softmax", descriptor_scale=-1)  # checked before the empty case
+    with pytest.raises(InputError, match="max_distance"):
+        match(a, a, max_distance="x")
+    with pytest.raises(InputError, match="array of numbers, got NoneType"):
+        match(None, a)
+    with pytest.raises(InputError, match="complex"):
+        match(a.astype(complex), a)
+
+
+def test_gms_checks_matches_before_opencv() -> None:
+    """An index outside the keypoints crashed OpenCV's matchGMS (segfault); negative ones
+    quietly gave nothing. Both are refused, as are non-integer or mis-shaped matches and raw
+    descriptor arrays (GMS needs keypoints and image sizes)."""
+    from ride_vo.errors import InputError
+
+    kp = np.random.default_rng(0).uniform(0, 100, (10, 2))
+    f0 = as_features(random_binary(10), kp, size=(100, 100))
+    f1 = as_features(random_binary(12), kp[:8], size=(100, 100))  # 8 keypoints
+    ok = np.array([[0, 0], [9, 7]])
+    assert gms_filter(f0, f1, ok).shape[1] == 2
+    assert gms_filter(f0, f1, np.zeros((0, 2), np.int64)).shape == (0, 2)
+    for bad, msg in [
+        (ok + 100000, "index 100009 of f0 is outside its 10 keypoints"),
+        (np.array([[0, 8]]), "index 8 of f1 is outside its 8 keypoints"),
+        (-np.ones((5, 2), int), "index -1 of f0"),
+        (ok.astype(float), "integer indices, got float64"),
+        (np.arange(7), r"\(M, 2\) array of indices, got shape \(7,\)"),
+    ]:
+        with pytest.raises(InputError, match=msg):
+            gms_filter(f0, f1, bad)
+    with pytest.raises(InputError, match="gms_filter: f0 must be a Features"):
+        gms_filter(f0.descriptors, f1, ok)
+    with pytest.raises(InputError, match="threshold_factor"):
+        gms_filter(f0, f1, ok, threshold_factor="x")
+
+
+def test_guided_ratio_checks_pred0_and_cell_px() -> None:
+    from ride_vo.errors import InputError
+
+    kp = np.random.default_rng(1).uniform(0, 100, (6, 2))
+    f0, f1 = as_features(random_binary(6), kp), as_features(random_binary(6, seed=1), kp)
+    assert match_ratio_guided(f0, f1, kp, 16).shape[1] == 2
+    for cell in (0, -5, float("nan"), "8"):
+        with pytest.raises(InputError, match="cell_px: must be a number > 0"):
+            match_ratio_guided(f0, f1, kp, cell)
+    with pytest.raises(InputError, match=r"pred0 must be \(6, 2\).*shape \(3, 2\)"):
+        match_ratio_guided(f0, f1, kp[:3], 16)
+    with pytest.raises(InputError, match="pred0"):
+        match_ratio_guided(f0, f1, kp.reshape(-1), 16)
+    with pytest.raises(InputError, match="f1 must be a Features"):
+        match_ratio_guided(f0, f1.descriptors, kp, 16)
+    # keypoints of f1 at NaN are never candidates (and give no cast warning)
+    nan1 = as_features(f1.descriptors, np.full((6, 2), np.nan))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert len(match_ratio_guided(f0, nan1, kp, 16, mutual=True)) == 0
