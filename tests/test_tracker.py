@@ -509,3 +509,23 @@ def test_sgbm_scale_reaches_the_stereo_depth(tmp_path, monkeypatch):
         cfg = TrackerConfig(features="orb", record=False, sgbm_scale=scale)
         track(open_sequence(root), cfg, tmp_path / out)
         assert seen and set(seen) == {scale}
+
+
+def test_trajectory_header_states_columns_unit_order_and_segments(tmp_path):
+    """trajectory.txt says its columns, unit (read back as metres even under a *_mm name)
+    and quaternion order; after tracking losses it says the segments do not connect."""
+    import shutil
+
+    from ride_vo.datasets.ground_truth import read_ground_truth
+
+    root, _ = make_sequence(tmp_path / "seq", n_frames=4)
+    out = tmp_path / "out"
+    # no frame can reach this many inliers: every frame starts a new segment
+    cfg = TrackerConfig(features="orb", record=False, min_inliers=100000)
+    res = track(open_sequence(root), cfg, out)
+    assert res.summary["n_segments"] == 4 and res.summary["tracking_losses"] == 3
+    head = [ln for ln in (out / outputs.TRAJECTORY).read_text().splitlines() if ln[:1] == "#"]
+    assert "timestamp tx ty tz qx qy qz qw (unit: m; seconds; quaternion order xyzw" in head[1]
+    assert head[2].startswith("# 4 segments (tracking was lost 3 times)")
+    shutil.copy(out / outputs.TRAJECTORY, tmp_path / "est_mm.txt")
+    assert not read_ground_truth(tmp_path / "est_mm.txt").unit_mm  # the header's unit wins

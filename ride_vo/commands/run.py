@@ -140,7 +140,14 @@ def report(summary: dict, out: Path) -> str:
     lines += [
         f"  frames        {summary['frames_posed']} posed of {summary['frames_processed']} processed"
         f" ({len(summary['lost_frames'])} lost, {len(summary['skipped_frames'])} skipped)",
-        f"  keyframes     {summary['keyframes']}, segments {summary['n_segments']}, map points {summary['map_points']}",
+        f"  keyframes     {summary['keyframes']}, segments {summary['n_segments']}"
+        + (
+            f" (tracking lost {summary['tracking_losses']} times: each segment restarts from "
+            "the last known pose)"
+            if summary["tracking_losses"]
+            else ""
+        )
+        + f", map points {summary['map_points']}",
         f"  inliers       mean {inl['mean']:.0f}, median {inl['median']:.0f}, min {inl['min']}",
         f"  depth         keypoints with depth {100 * summary['depth']['keypoints_with_depth_mean']:.0f}%"
         f", dense coverage {100 * summary['depth']['dense_coverage_mean']:.0f}%",

@@ -40,6 +40,23 @@ class FrameEvent:
     ground_truth: np.ndarray | None = None  # (N,3) mm in the internal world, once per run
 
 
+def trajectory_header(title: str, n_segments: int) -> str:
+    """The header of trajectory.txt / keyframes.txt: what the columns are, in which unit and
+    quaternion order (``unit: m`` also tells ``read_ground_truth`` the unit), and, after a
+    tracking loss, that the segments do not connect."""
+    lines = [
+        f"{title}: left camera-to-world, world = left camera of the first keyframe",
+        "timestamp tx ty tz qx qy qz qw (unit: m; seconds; quaternion order xyzw, w last)",
+    ]
+    if n_segments > 1:
+        lines.append(
+            f"{n_segments} segments (tracking was lost {n_segments - 1} times): each segment "
+            "starts where the last pose was known and its motion does not connect to the one "
+            "before; summary.json 'segments' gives their frames"
+        )
+    return "\n".join(lines)
+
+
 class TrackerView(Protocol):
     """The read-only side of the tracker that observers see."""
 
@@ -242,18 +259,15 @@ class OutputWriter:
         self.write(view, final=True, points=True)
 
     def write(self, view: TrackerView, final: bool, points: bool) -> dict[str, Any]:
-        hdr = (
-            f"ride-vo run {self.name}: left camera-to-world, metres, "
-            "world = left camera of the first keyframe"
-        )
+        summary = view.summary(final)
+        hdr = trajectory_header(f"ride-vo run {self.name}", summary.get("n_segments", 1))
         stamps, poses = view.posed()
         outputs.write_trajectory(self.out / outputs.TRAJECTORY, stamps, poses, header=hdr)
         kst, kps = view.keyframe_poses()
         outputs.write_trajectory(
-            self.out / outputs.KEYFRAMES, kst, kps, header=hdr.replace("run", "keyframes of")
+            self.out / outputs.KEYFRAMES, kst, kps, header=hdr.replace("run", "keyframes of", 1)
         )
         if points:
             outputs.write_ply(self.out / outputs.POINTS, *view.raw_map())
-        summary = view.summary(final)
         outputs.write_summary(self.out / outputs.SUMMARY, summary)
         return summary
