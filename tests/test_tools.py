@@ -323,6 +323,31 @@ def test_shell_entry_points_have_help(script):
     assert r.returncode == 0 and "usage:" in r.stdout.lower()
 
 
+@pytest.mark.parametrize("script", ["install.sh", "quickstart.sh", "test.sh"])
+def test_install_scripts_print_help_without_installing(tmp_path, script):
+    """--help (or -h, anywhere) prints the usage and installs nothing: the scripts run from a
+    copy of tools/ whose repository has no .venv, with a Python and a pip that would fail."""
+    import shutil
+    import subprocess
+
+    tools = tmp_path / "repo" / "tools"
+    tools.mkdir(parents=True)
+    for name in ("install.sh", "quickstart.sh", "test.sh"):
+        shutil.copy(TOOLS / name, tools / name)
+    env = dict(os.environ, PYTHON="false", PIP_NO_INDEX="1", PIP_INDEX_URL="http://127.0.0.1:9")
+    for argv in (["--help"], ["-h"]) + (() if script == "install.sh" else (["-x", "--help"],)):
+        r = subprocess.run(["bash", str(tools / script), *argv], capture_output=True,
+                           text=True, timeout=30, env=env)  # fmt: skip
+        assert r.returncode == 0, r.stderr
+        assert r.stdout.startswith(f"usage: bash tools/{script}") and not r.stderr
+    assert not (tmp_path / "repo" / ".venv").exists()
+    if script == "install.sh":  # it takes no arguments
+        r = subprocess.run(["bash", str(tools / script), "--bogus"], capture_output=True,
+                           text=True, timeout=30, env=env)  # fmt: skip
+        assert r.returncode == 2 and "unknown argument '--bogus'" in r.stderr
+        assert not (tmp_path / "repo" / ".venv").exists()
+
+
 def test_train_gpu_runs_on_the_cpu_within_its_limit_and_resumes(tmp_path: Path):
     """tools/train_gpu.sh with a tiny limit on the CPU: it stops by itself, leaves a
     resumable state, the logs, an ONNX export and its report; a second call continues the
