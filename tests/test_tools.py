@@ -198,6 +198,7 @@ def test_pool_merges_earlier_runs_and_refuses_duplicates(bench, tmp_path, capsys
     [
         ("bench_tracker", ["--help"]),
         ("bench_extractor", ["--help"]),
+        ("build_graphs", ["--help"]),
         ("profile_pose", ["--help"]),
         ("profile_gil", ["--help"]),
         ("swap_detector", ["--help"]),
@@ -216,6 +217,27 @@ def test_python_entry_points_have_help(name, argv, capsys):
         _load(name).main(argv)
     assert e.value.code == 0
     assert "usage:" in capsys.readouterr().out
+
+
+def test_build_graphs_help_writes_nothing(tmp_path):
+    """--help prints the usage and leaves the graphs alone; the script runs from a copy of
+    tools/, so that it could only ever write into the copy's ride_vo/graphs."""
+    import shutil
+    import subprocess
+    import sys
+
+    from ride_vo import hamming
+
+    tools = tmp_path / "repo" / "tools"
+    tools.mkdir(parents=True)
+    shutil.copy(TOOLS / "build_graphs.py", tools)
+    cmd = [sys.executable, str(tools / "build_graphs.py")]
+    r = subprocess.run([*cmd, "--help"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout.startswith("usage:")
+    assert not (tmp_path / "repo" / "ride_vo").exists()
+    r = subprocess.run([*cmd, "--out", str(tmp_path / "g")], capture_output=True, timeout=60)
+    assert r.returncode == 0
+    assert (tmp_path / "g" / hamming.GRAPH_FILE).read_bytes() == hamming.build_graph()
 
 
 def test_profile_pose_times_every_pose_call_and_restores_the_estimators(tmp_path, capsys):
