@@ -60,6 +60,12 @@ def test_bench_tracker_refuses_a_bad_setting_before_any_run(bench, tmp_path, cap
     assert bench.main([*argv, "--set", "record_every=0"]) == 2
     assert "record_every 0 must be at least 1" in capsys.readouterr().err
     assert bench.main([*argv, "--set", 'matcher="foo"']) == 2
+    argv[1] = "bogus"  # an unknown feature type, or a render seed numpy refuses
+    assert bench.main(argv) == 2
+    assert "--features 'bogus': unknown; choose from auto," in capsys.readouterr().err
+    argv[1] = "orb"
+    assert bench.main([*argv, "--synth-seeds", "-1"]) == 2
+    assert "--synth-seeds -1: must be at least 0" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())  # no sequence written, nothing run
 
 

@@ -330,21 +330,31 @@ def main(argv: list[str] | None = None) -> int:
     if args.pool:
         return pool(args.pool, Path(args.json or Path(args.work) / "tracker.json"), argv)
     logging.basicConfig(level=logging.WARNING)
-    from ride_vo.errors import InputError
+    if args.model_dir:
+        os.environ["RIDE_VO_MODEL_DIR"] = str(Path(args.model_dir).resolve())
+    from ride_vo.errors import InputError, NotAvailableError, RideVOError
+    from ride_vo.features import LEARNED, NAMES, default_model_path
     from ride_vo.tracker import TrackerConfig
     from ride_vo.tracker import preset as get_preset
     from ride_vo.tracking.config import parse_settings
 
-    try:  # a bad setting or preset fails here, before any run, with the tracker's message
+    try:  # bad input fails here, before any sequence is rendered or run
         settings = parse_settings(args.set)
         TrackerConfig.from_dict(settings, base=get_preset(args.preset))
-    except InputError as e:
+        for f in args.features or []:
+            key = f.strip().lower()
+            if key != "auto" and key not in NAMES:
+                raise InputError(f"--features {f!r}: unknown; choose from auto, {', '.join(NAMES)}")
+            if key in LEARNED and not default_model_path(key).is_file():
+                raise NotAvailableError(
+                    f"--features {f}: model file {default_model_path(key)} is missing "
+                    f"(--model-dir DIR: a folder that has {key}.onnx)"
+                )
+        if min(args.synth_seeds) < 0:
+            raise InputError(f"--synth-seeds {min(args.synth_seeds)}: must be at least 0")
+    except RideVOError as e:
         print(f"bench_tracker: {e}", file=sys.stderr)
-        return 2
-    if args.model_dir:
-        os.environ["RIDE_VO_MODEL_DIR"] = str(Path(args.model_dir).resolve())
-
-    from ride_vo.features import default_model_path
+        return e.exit_code
 
     feats = args.features or (
         ["sift", "orb"] + [n for n in ("ride-p", "ride-t") if default_model_path(n).is_file()]
