@@ -500,6 +500,12 @@ def test_synth_matches_scores_sift_as_subpixel_on_the_exact_geometry(tmp_path, c
     assert "synth_matches: --size" in capsys.readouterr().err
 
 
+def test_synth_matches_refuses_a_negative_seed_before_rendering(capsys):
+    argv = ["--seeds", "-1", "--features", "orb", "--kinds", "gentle"]
+    assert _load("synth_matches").main(argv) == 2
+    assert capsys.readouterr().err == "synth_matches: --seeds -1: must be at least 0\n"
+
+
 def test_bench_tracker_names_render_seeds_apart_and_keeps_seed_0s_names(bench):
     """Render seed 0 keeps the names earlier JSONs pool under; other seeds get their own
     rows and folders, so a ratio table never pairs two different scenes."""

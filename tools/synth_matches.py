@@ -236,6 +236,8 @@ def main(argv: list[str] | None = None) -> int:
         )
     if args.frames < 2 or args.every < 1 or min(args.steps) < 1:
         return fail("--frames must be >= 2, --every and --steps >= 1")
+    if min(args.seeds) < 0:
+        return fail(f"--seeds {min(args.seeds)}: must be at least 0")
     try:
         w, h = (int(v) for v in args.size.lower().split("x"))
     except ValueError:
