@@ -225,6 +225,24 @@ def test_python_entry_points_have_help(name, argv, capsys):
     assert "usage:" in capsys.readouterr().out
 
 
+def test_bench_extractor_refuses_bad_frames_and_models_in_one_line(tmp_path, capsys):
+    mod = _load("bench_extractor")
+    (tmp_path / "bad.png").write_text("not an image")
+    cases = [
+        (["--frames", str(tmp_path / "nope")], "no such folder"),
+        (["--frames", str(tmp_path / "nope"), "--model", "x.onnx"], "--model x.onnx: no such"),
+        (["--frames", str(tmp_path)], "bad.png: cannot read the image"),
+        (["--rounds", "0"], "--rounds 0: must be at least 1"),
+    ]
+    for argv, message in cases:
+        assert mod.main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("bench_extractor: ") and message in err and err.count("\n") == 1
+    (tmp_path / "bad.png").unlink()
+    assert mod.main(["--frames", str(tmp_path)]) == 2
+    assert "no .jpg or .png images" in capsys.readouterr().err
+
+
 def test_build_graphs_help_writes_nothing(tmp_path):
     """--help prints the usage and leaves the graphs alone; the script runs from a copy of
     tools/, so that it could only ever write into the copy's ride_vo/graphs."""

@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -57,15 +58,32 @@ def build(model: Path, prec: str, sparse: bool, threads: int | None) -> RideExtr
     return ex
 
 
-def main(argv: list[str] | None = None) -> None:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     ap.add_argument("--frames", default="../shared/data/scared_d9_640/left")
     ap.add_argument("--model", default=str(packaged_model_dir() / "ride-t.onnx"))
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--baseline-model", default=None, help="another export to time beside")
     args = ap.parse_args(argv)
+
+    def fail(msg: str) -> int:
+        print(f"bench_extractor: {msg}", file=sys.stderr)
+        return 2
+
+    if args.rounds < 1:
+        return fail(f"--rounds {args.rounds}: must be at least 1")
+    for opt, model in (("--model", args.model), ("--baseline-model", args.baseline_model)):
+        if model is not None and not Path(model).is_file():
+            return fail(f"{opt} {model}: no such file")
+    if not Path(args.frames).is_dir():
+        return fail(f"--frames {args.frames}: no such folder")
     files = sorted(p for p in Path(args.frames).iterdir() if p.suffix in (".jpg", ".png"))[:20]
+    if not files:
+        return fail(f"--frames {args.frames}: no .jpg or .png images in it")
     imgs = [cv2.imread(str(f)) for f in files]
+    unread = [f for f, im in zip(files, imgs) if im is None]
+    if unread:
+        return fail(f"{unread[0]}: cannot read the image")
     print(json.dumps({"load_start": os.getloadavg()}))
     variants = [(name, Path(args.model), *rest) for name, *rest in VARIANTS]
     if args.baseline_model:
@@ -91,7 +109,8 @@ def main(argv: list[str] | None = None) -> None:
             "keypoints": r[0][2],
         }))  # fmt: skip
     print(json.dumps({"load_end": os.getloadavg()}))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
