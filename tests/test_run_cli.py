@@ -127,3 +127,22 @@ def test_accuracy_without_shared_timestamps_is_a_plain_message():
     acc = trajectory_accuracy(np.arange(3.0), T, np.arange(3.0) + 10.0, T)
     assert acc is not None and "only 0 poses share timestamps" in acc["error"]
     assert "Error" not in acc["error"] and "Exception" not in acc["error"]  # no class names
+
+
+def test_a_run_stopped_by_bad_input_says_failed_in_its_summary(tmp_path, capsys):
+    """Frames too small for the network stop the run at its first frame: exit 2, and the
+    summary says failed and why (not finished with 0 frames)."""
+    import pytest
+
+    from ride_vo.features import default_model_path
+
+    if not default_model_path("ride-p").is_file():
+        pytest.skip("no shipped ride-p")
+    root, _ = make_sequence(tmp_path / "s", n_frames=2)
+    out = tmp_path / "o"
+    argv = ["run", str(root), "--features", "ride-p", "--set", "input_size=40", "-o", str(out)]
+    assert main([*argv, "-q", "--no-record"]) == 2
+    err = capsys.readouterr().err
+    assert "too small for ride-p" in err and "Traceback" not in err
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"] == "failed" and "too small for ride-p" in s["error"]

@@ -175,6 +175,7 @@ def build_summary(t: Any, final: bool) -> dict[str, Any]:
         },
         "map_points": len(mp.landmarks),
         "recording_error": t.recording_error,
+        "error": t.error,
         **timing,
         "pipelined": t.pipeline_depth > 0,
         "elapsed_s": loop_s,

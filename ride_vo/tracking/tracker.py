@@ -151,6 +151,7 @@ class Tracker:
         if cfg.refine:
             import ride_vo.graph  # noqa: F401
         self.status = "running"
+        self.error: str | None = None  # why the run stopped, when status is "failed"
         self._feed: Any = None
         self._event: FrameEvent | None = None
         self._t_loop: float | None = None
@@ -408,6 +409,10 @@ class Tracker:
                     )
         except KeyboardInterrupt:
             self.status = "interrupted"
+            raise
+        except InputError as e:  # e.g. frames too small for the network: nothing more can run
+            self.status = "failed"
+            self.error = str(e)
             raise
         finally:
             # the recorder's worker finishes the frames handed to it: that wait is part of
