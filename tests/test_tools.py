@@ -116,6 +116,7 @@ def test_figures_rrd_draws_a_run_recording_without_the_overlap_credit(tmp_path, 
     rows = tool.load(tmp_path / "run" / "run.rrd")
     assert any(e.endswith("/overlap") for e in rows)  # prefetching logs the credit ...
     import matplotlib.axes
+    import matplotlib.figure
 
     labels: list[str] = []
     real_plot = matplotlib.axes.Axes.plot
@@ -125,11 +126,41 @@ def test_figures_rrd_draws_a_run_recording_without_the_overlap_credit(tmp_path, 
         return real_plot(self, *a, **k)
 
     monkeypatch.setattr(matplotlib.axes.Axes, "plot", spy)
+    titles: list[str] = []
+    real_suptitle = matplotlib.figure.Figure.suptitle
+
+    def suptitle(self, t, **k):
+        titles.append(t)
+        return real_suptitle(self, t, **k)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "suptitle", suptitle)
     out = tool.render(tmp_path / "run" / "run.rrd", tmp_path / "fig.png")
     img = cv2.imread(str(out))
     assert img is not None and img.shape[0] > 500 and img.shape[1] > 1000
     assert "features" in labels and "pose" in labels
     assert "overlap" not in labels  # ... which is not a stage, so it is not drawn as one
+    # the title names the recording (not the estimated positions)
+    assert titles == [f"{tmp_path / 'run' / 'run.rrd'} (rendered from the .rrd with matplotlib)"]
+
+
+def test_figures_refuses_a_file_that_is_no_recording_and_a_figure_name_it_cannot_write(
+    tmp_path, capsys
+):
+    tool = _load("figures")
+    summary = tmp_path / "summary.json"
+    summary.write_text('{\n  "status": "ok"\n}\n')
+    assert tool.main(["rrd", str(summary), "-o", str(tmp_path / "a.png")]) == 2
+    err = capsys.readouterr().err
+    assert (
+        err.startswith(f"figures rrd: {summary}: not a Rerun recording (") and err.count("\n") == 1
+    )
+    rrd = tmp_path / "run.rrd"
+    rrd.write_bytes(b"")
+    for argv in (["rrd", str(rrd)], ["rotation", str(summary)], ["runs", f"a={tmp_path}"]):
+        assert tool.main([*argv, "-o", str(tmp_path / "fig.txt")]) == 2
+        err = capsys.readouterr().err
+        assert "-o " in err and "matplotlib cannot write .txt files; name a .png" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.rrd", "summary.json"]
 
 
 def test_figures_runs_joins_folders_in_iteration_order(tmp_path):

@@ -103,8 +103,14 @@ def load(path: Path) -> dict[str, list[tuple[int, dict]]]:
     """entity path -> [(frame or -1 when static, {column: value})] in file order."""
     import rerun.chunk as rc
 
+    from ride_vo.errors import InputError
+
     rows: dict[str, list[tuple[int, dict]]] = defaultdict(list)
-    for chunk in rc.RrdReader(str(path)).stream().to_chunks():
+    try:
+        chunks = rc.RrdReader(str(path)).stream().to_chunks()
+    except (RuntimeError, ValueError) as e:  # not an .rrd, truncated, empty
+        raise InputError(f"{path}: not a Rerun recording ({' '.join(str(e).split())})") from None
+    for chunk in chunks:
         rb = chunk.to_record_batch()
         cols = {n: rb.column(n).to_pylist() for n in rb.schema.names if ":" in n}
         frames = (
@@ -153,12 +159,12 @@ def render(path: Path, out: Path, frame: int | None = None) -> Path:
     # 3D view
     ax3 = fig.add_subplot(gs[:, 0], projection="3d")
     # the estimated path: one entity per block of positions (an older recording: one entity)
-    path = []
+    positions = []
     for p in sorted(p for p in rows if p.startswith("/world/trajectory/estimated")):
         strips = _at(rows[p], frame, "LineStrips3D:strips")
-        path += list(strips[0]) if strips else []
-    if path:
-        P = np.array(path)
+        positions += list(strips[0]) if strips else []
+    if positions:
+        P = np.array(positions)
         ax3.plot(P[:, 0], P[:, 1], P[:, 2], color=(0, 0.63, 1), lw=2, label="estimated")
     gt = _at(rows.get("/world/trajectory/ground_truth", []), 10**12, "LineStrips3D:strips")
     if gt:
@@ -405,7 +411,30 @@ def main(argv: list[str] | None = None) -> int:
     u.add_argument("--mark", type=float, default=None, help="a dotted line at this iteration")
     u.set_defaults(func=runs)
     args = p.parse_args(argv)
-    return args.func(args)
+    from ride_vo.errors import RideVOError
+
+    try:
+        if args.figure != "synthetic-vs-real" and args.out is not None:
+            _check_figure_suffix(args.out)
+        return args.func(args)
+    except RideVOError as e:
+        print(f"figures {args.figure}: {e}", file=sys.stderr)
+        return e.exit_code
+
+
+def _check_figure_suffix(out: Path) -> None:
+    """An InputError, before any work, for a file name matplotlib cannot write (no suffix:
+    matplotlib adds .png)."""
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    from ride_vo.errors import InputError
+
+    kinds = FigureCanvasBase.get_supported_filetypes()
+    if out.suffix and out.suffix[1:].lower() not in kinds:
+        raise InputError(
+            f"-o {out}: matplotlib cannot write {out.suffix} files; name a .png "
+            f"(or {', '.join('.' + k for k in sorted(kinds) if k != 'png')})"
+        )
 
 
 if __name__ == "__main__":
