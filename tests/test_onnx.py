@@ -170,6 +170,25 @@ def test_extractor_errors(tmp_path, tiny):
         ex(np.zeros((30, 100), np.uint8))
 
 
+def test_load_extractor_says_a_model_path_is_a_folder(tmp_path, monkeypatch):
+    """A folder as the model (model_path=, or <name>.onnx in the model folder) is named as a
+    folder (exit 2), not as a missing file; the missing-model message also tells a CLI user
+    what to do (RIDE_VO_MODEL_DIR), model_path= being for Python callers."""
+    from ride_vo.errors import InputError, NotAvailableError
+    from ride_vo.features import load_extractor
+
+    with pytest.raises(InputError, match="is a folder; expected the .onnx file"):
+        load_extractor("ride-p", model_path=tmp_path)
+    monkeypatch.setenv("RIDE_VO_MODEL_DIR", str(tmp_path))
+    (tmp_path / "ride.onnx").mkdir()
+    with pytest.raises(InputError, match=r"ride\.onnx is a folder"):
+        load_extractor("ride")
+    with pytest.raises(NotAvailableError) as e:
+        load_extractor("ride-t")
+    assert "set RIDE_VO_MODEL_DIR" in str(e.value)
+    assert "(from Python) pass model_path=" in str(e.value)
+
+
 def test_runtime_module_imports_without_torch():
     code = (
         "import sys; import ride_vo.features.ride as r; "

@@ -100,7 +100,7 @@ def _missing_model_message(name: str, path: Path) -> str:
     return (
         f"{name}: model file {path} is missing; train and export it with "
         f"`ride-vo train` then `ride-vo export` (writes {path.name} there), "
-        f"set RIDE_VO_MODEL_DIR to a folder that has it, or pass model_path="
+        "set RIDE_VO_MODEL_DIR to a folder that has it, or (from Python) pass model_path="
     )
 
 
@@ -115,8 +115,9 @@ def _ride_extractor_class() -> Callable[..., Extractor]:
 def load_extractor(name: str, **options: Any) -> Extractor:
     """An extractor ``image -> Features`` by name (see the module docstring for options).
 
-    Raises InputError for an unknown name or option, NotAvailableError when a learned
-    model file (``<name>.onnx`` in :func:`model_dir`, or ``model_path=``) is missing.
+    Raises InputError for an unknown name or option or a model path that is a folder,
+    NotAvailableError when a learned model file (``<name>.onnx`` in :func:`model_dir`, or
+    ``model_path=``) is missing.
     """
     key = name.strip().lower()
     if key in CLASSICAL_NAMES:
@@ -128,6 +129,8 @@ def load_extractor(name: str, **options: Any) -> Extractor:
     if key in LEARNED:
         model_path = options.pop("model_path", None)
         path = Path(model_path) if model_path is not None else default_model_path(key)
+        if path.is_dir():
+            raise InputError(f"{key}: model file {path} is a folder; expected the .onnx file")
         if not path.is_file():
             raise NotAvailableError(_missing_model_message(key, path))
         cls = _ride_extractor_class()
