@@ -274,6 +274,42 @@ def test_bench_extractor_refuses_bad_frames_and_models_in_one_line(tmp_path, cap
     assert "no .jpg or .png images" in capsys.readouterr().err
 
 
+def test_compare_runs_says_which_folder_is_missing(tmp_path, capsys):
+    mod = _load("compare_runs")
+    head = "iteration,s_per_it,loss,orientation,description,keypoint\n"
+    for name, it in (("a", 10), ("b", 20)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "train.csv").write_text(head + f"{it},1,1,1,1,1\n")
+    a, b = str(tmp_path / "a"), str(tmp_path / "b")
+    cases = [
+        (
+            [str(tmp_path / "nope1"), str(tmp_path / "nope2")],
+            f"{tmp_path / 'nope1'}: no such folder",
+        ),
+        ([a, str(tmp_path / "nope2")], f"{tmp_path / 'nope2'}: no such folder"),
+        ([a, str(tmp_path)], f"{tmp_path}: no train.csv (not a `ride-vo train --out` folder)"),
+        ([a, b], "no iteration logged by both runs"),
+    ]
+    for argv, message in cases:
+        assert mod.main(argv) == 2
+        assert capsys.readouterr().err == f"compare_runs: {message}\n"
+    assert mod.main([a, a, "--window", "1"]) == 0
+    assert "iterations 10-10: 1 rows logged by both" in capsys.readouterr().out
+
+
+def test_check_viewer_checks_the_recording_before_the_browser(tmp_path, capsys):
+    mod = _load("check_viewer")
+    argv = [str(tmp_path / "nope.rrd"), "--chromium", "no-such-browser-here"]
+    assert mod.main(argv) == 2
+    assert capsys.readouterr().err == f"check_viewer: no such recording: {tmp_path / 'nope.rrd'}\n"
+    (tmp_path / "run.rrd").write_bytes(b"")
+    argv[0] = str(tmp_path / "run.rrd")
+    assert mod.main([*argv, "--size", "big"]) == 2
+    assert "--size 'big': expected WxH" in capsys.readouterr().err
+    assert mod.main(argv) == 2
+    assert "no-such-browser-here not found" in capsys.readouterr().err
+
+
 def test_build_graphs_help_writes_nothing(tmp_path):
     """--help prints the usage and leaves the graphs alone; the script runs from a copy of
     tools/, so that it could only ever write into the copy's ride_vo/graphs."""

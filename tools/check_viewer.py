@@ -337,6 +337,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--series", type=Path, help="keep every screenshot taken, in this folder")
     ap.add_argument("--console", action="store_true", help="print the page's console lines")
     a = ap.parse_args(argv)
+    if not a.rrd.is_file():  # the user's input first, then what the machine lacks
+        print(f"check_viewer: no such recording: {a.rrd}", file=sys.stderr)
+        return 2
+    try:
+        w, h = (int(v) for v in a.size.lower().split("x"))
+    except ValueError:
+        print(f"check_viewer: --size {a.size!r}: expected WxH, e.g. 1600x1000", file=sys.stderr)
+        return 2
     if not shutil.which(a.chromium):
         print(f"check_viewer: {a.chromium} not found (apt-get install chromium)", file=sys.stderr)
         return 2
@@ -344,11 +352,7 @@ def main(argv: list[str] | None = None) -> int:
     if not shutil.which(rerun):
         print(f"check_viewer: no rerun CLI at {rerun}", file=sys.stderr)
         return 2
-    if not a.rrd.is_file():
-        print(f"check_viewer: no such recording: {a.rrd}", file=sys.stderr)
-        return 2
     out = a.out or a.rrd.with_name("web_viewer.png")
-    w, h = (int(v) for v in a.size.lower().split("x"))
     lines, seen = screenshot(
         a.rrd, out, lambda img: check(img, a.min_coverage, a.min_contrast)["ok"], (w, h),
         a.wait, a.min_wait, renderer=a.renderer, chromium=a.chromium, rerun=rerun,

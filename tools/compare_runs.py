@@ -16,6 +16,7 @@ import argparse
 import csv
 import math
 import statistics
+import sys
 from pathlib import Path
 
 TERMS = ("loss", "orientation", "description", "keypoint")
@@ -32,18 +33,30 @@ def read(path: Path) -> dict[int, dict[str, float]]:
         return rows
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("run_a", type=Path)
     ap.add_argument("run_b", type=Path)
     ap.add_argument("--window", type=int, default=50, help="iterations per window")
     ap.add_argument("--names", nargs=2, default=None, help="column names (default the folders)")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
+
+    def fail(msg: str) -> int:
+        print(f"compare_runs: {msg}", file=sys.stderr)
+        return 2
+
+    for run in (args.run_a, args.run_b):
+        if not run.is_dir():
+            return fail(f"{run}: no such folder")
+        if not (run / "train.csv").is_file():
+            return fail(f"{run}: no train.csv (not a `ride-vo train --out` folder)")
+    if args.window < 1:
+        return fail(f"--window {args.window}: must be at least 1")
     na, nb = args.names or (args.run_a.name, args.run_b.name)
     ta, tb = read(args.run_a / "train.csv"), read(args.run_b / "train.csv")
     common = sorted(set(ta) & set(tb))
     if not common:
-        raise SystemExit("compare_runs: no iteration logged by both runs")
+        return fail("no iteration logged by both runs")
     sa = [ta[i]["s_per_it"] for i in common]
     sb = [tb[i]["s_per_it"] for i in common]
     ma, mb = statistics.median(sa), statistics.median(sb)
@@ -51,8 +64,10 @@ def main() -> int:
     print(f"| s per iteration (train.csv rows) | {na} | {nb} | {na} / {nb} |")
     print("|---|---|---|---|")
     print(f"| median | {ma:.3f} | {mb:.3f} | {ma / mb:.2f} |")
-    qa, qb = statistics.quantiles(sa, n=4), statistics.quantiles(sb, n=4)
-    print(f"| quartiles | {qa[0]:.3f}-{qa[2]:.3f} | {qb[0]:.3f}-{qb[2]:.3f} | |\n")
+    if len(common) > 1:  # quartiles need two rows
+        qa, qb = statistics.quantiles(sa, n=4), statistics.quantiles(sb, n=4)
+        print(f"| quartiles | {qa[0]:.3f}-{qa[2]:.3f} | {qb[0]:.3f}-{qb[2]:.3f} | |")
+    print()
 
     w = args.window
     print("| iterations | " + " | ".join(f"{t} {na} / {nb} (B-A)" for t in TERMS) + " |")
