@@ -115,3 +115,65 @@ def test_runtime_imports_without_torch() -> None:
         "import ride_vo.features.ride; assert 'torch' not in sys.modules, 'torch imported'"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+@pytest.fixture
+def packaged_models(monkeypatch):
+    monkeypatch.delenv("RIDE_VO_MODEL_DIR", raising=False)
+    for name in ("ride-t", "ride-p"):
+        if not default_model_path(name).is_file():
+            pytest.skip(f"{name} is not shipped in this checkout")
+
+
+@pytest.mark.parametrize("name", ["ride-t", "ride-p"])
+def test_learned_extractors_check_images_as_the_classical_ones(name, packaged_models) -> None:
+    """Float images were taken as [0, 1] (a 0-255 float64 frame gave a few matches, uint16
+    garbage), lists and bools raised cv2.error: now the classical extractors' check, with
+    its messages; BGRA is accepted as there, and an empty image gives no features."""
+    ex, orb = load_extractor(name, max_keypoints=50, threads=1), load_extractor("orb")
+    img = blob_image()
+    bad = [
+        img.astype(np.float64),
+        img.astype(np.float32) / 255,
+        img.astype(np.uint16) * 256,
+        img > 100,
+        img.tolist(),
+        None,
+        "frame.png",
+        np.zeros((64, 64, 2), np.uint8),
+        np.zeros((1, 64, 64, 3), np.uint8),
+    ]
+    for image in bad:
+        messages = []
+        for e in (ex, orb):
+            with pytest.raises(InputError, match="^image: expected") as err:
+                e(image)
+            messages.append(str(err.value))
+        assert messages[0] == messages[1]
+    with pytest.raises(InputError, match=r"got float64 \(scale it to 0-255"):
+        ex(img.astype(np.float64))
+    gray = ex(img)
+    bgra = ex(np.dstack([img, img, img, np.full_like(img, 255)]))
+    np.testing.assert_array_equal(gray.keypoints, bgra.keypoints)
+    for empty in (np.zeros((0, 0), np.uint8), np.zeros((0, 5, 3), np.uint8)):
+        f, fo = ex(empty), orb(empty)
+        assert len(f) == len(fo) == 0
+        assert f.descriptors.shape == (0, ex.descriptor_dim) and f.image_size == fo.image_size
+
+
+@pytest.mark.parametrize("name", ["ride-t", "ride-p"])
+def test_a_uniform_image_has_no_learned_keypoints(name, packaged_models) -> None:
+    """A uniform image gives a flat score map; it gave max_keypoints keypoints of one
+    score. Now none, as ORB and SIFT give none (the tracker handles frames without
+    features)."""
+    ex = load_extractor(name, max_keypoints=2000, threads=1)
+    for v in (0, 128, 255):
+        img = np.full((96, 128), v, np.uint8)
+        f = ex(img)
+        assert len(f) == 0 and f.image_size == (128, 96)
+        assert f.descriptors.shape == (0, ex.descriptor_dim)
+        assert len(load_extractor("orb")(img)) == len(load_extractor("sift")(img)) == 0
+        assert len(ex(np.dstack([img] * 3))) == 0
+    img = np.zeros((96, 128), np.uint8)
+    img[40:60, 50:80] = 200  # one bright patch: corners to find
+    assert len(ex(img)) > 0

@@ -2,7 +2,11 @@
 
 >>> from ride_vo.features import load_extractor
 >>> ex = load_extractor("orb", max_keypoints=2000)
->>> f = ex(image)            # uint8 gray (H, W) or BGR (H, W, 3)  ->  Features
+>>> f = ex(image)            # uint8 gray (H, W), BGR (H, W, 3) or BGRA  ->  Features
+
+Every extractor checks its image the same way (:func:`ride_vo.features.base.to_gray_uint8`):
+any other dtype (float, uint16, bool) or shape is an InputError, not a guess at its range;
+an empty image, or for the learned ones a uniform image, gives no features.
 
 Every extractor returns :class:`ride_vo.features.base.Features`: keypoints (N, 2) (x, y)
 in the given image's pixels, scores (N,), descriptors (N, D) float32 L2-normalised or uint8

@@ -30,26 +30,10 @@ import cv2
 import numpy as np
 
 from ride_vo.errors import InputError
-from ride_vo.features.base import Features
+from ride_vo.features.base import Features, to_gray_uint8
 
 DEFAULT_MAX_KEYPOINTS = 10000
 MIN_SIDE = 8  # images with a shorter side give no features
-
-
-def to_gray_uint8(image: np.ndarray) -> np.ndarray:
-    """A contiguous uint8 (H, W) view/copy of a uint8 gray, (H, W, 1), BGR or BGRA image."""
-    if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
-        what = type(image).__name__ if not isinstance(image, np.ndarray) else str(image.dtype)
-        raise InputError(f"image: expected a uint8 grayscale or BGR array, got {what}")
-    if image.ndim == 3 and image.shape[2] == 1:
-        image = image[:, :, 0]
-    if image.ndim == 3 and image.shape[2] == 3:
-        image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    elif image.ndim == 3 and image.shape[2] == 4:
-        image = cv2.cvtColor(image, cv2.COLOR_BGRA2GRAY)
-    if image.ndim != 2:
-        raise InputError(f"image: expected shape (H, W) or (H, W, 3), got {tuple(image.shape)}")
-    return np.ascontiguousarray(image)
 
 
 def target_size(w: int, h: int, input_size: int | tuple[int, int] | None) -> tuple[int, int]:

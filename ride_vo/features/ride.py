@@ -3,13 +3,15 @@
 No torch here: the runtime path reads ``<model>.onnx`` and its JSON sidecar
 ``<model>.json`` written by ``ride_vo.ride.export.export_onnx`` (``ride-vo export``).
 
-Pipeline of ``RideExtractor.__call__``: BGR -> gray (cv2.COLOR_BGR2GRAY), optional resize
-to ``input_size`` (cv2.INTER_AREA when shrinking, INTER_LINEAR otherwise), uint8 / 255,
-(x - mean) / std, the network (dense score map and raw descriptor fields), then in numpy:
-score threshold, border margin, optional NMS, top-k, and at the kept pixels only the
-orientation (argmax of the histogram field; with ``alignment="continuous"`` the angle of
-its first circular harmonic; with ``"peak"`` the argmax refined by the parabola through its
-bin and its two neighbours), the group alignment (cyclic shift of every field by minus the
+Pipeline of ``RideExtractor.__call__``: a uint8 gray, BGR or BGRA image (anything else is
+an InputError, the check the classical extractors make; an empty or uniform image gives no
+features, see :meth:`RideExtractor.__call__`)
+-> gray (cv2.COLOR_BGR2GRAY), optional resize to ``input_size`` (cv2.INTER_AREA when
+shrinking, INTER_LINEAR otherwise), uint8 / 255, (x - mean) / std, the network (dense
+score map and raw descriptor fields), then in numpy: score threshold, border margin,
+optional NMS, top-k, and at the kept pixels only the orientation (argmax of the histogram field; with
+``alignment="continuous"`` the angle of its first circular harmonic; with ``"peak"`` the
+argmax refined by the parabola through its bin and its two neighbours), the group alignment (cyclic shift of every field by minus the
 orientation: a whole roll, or a fractional DFT shift, :func:`fractional_group_shift`) and
 the L2 normalisation.
 
@@ -45,7 +47,7 @@ import cv2
 import numpy as np
 
 from ride_vo.errors import InputError, NotAvailableError
-from ride_vo.features.base import Features
+from ride_vo.features.base import Features, to_gray_uint8
 
 
 def read_sidecar(model_path: str | Path) -> dict:
@@ -563,31 +565,33 @@ class RideExtractor:
     # -- steps, public so that benchmarks and tests can time or check each one ----------
 
     def preprocess(self, image: np.ndarray) -> tuple[np.ndarray, tuple[int, int], tuple[int, int]]:
-        """uint8 gray/BGR image -> (network input [1,1,h,w] float32, image (w,h), net (w,h))."""
-        img = np.asarray(image)
-        if img.ndim == 3 and img.shape[2] == 3:
-            img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-        elif img.ndim == 3 and img.shape[2] == 1:
-            img = img[:, :, 0]
-        if img.ndim != 2:
-            raise InputError(f"image of shape {np.shape(image)}: expected H x W or H x W x 3")
+        """uint8 gray/BGR(A) image (checked as the classical extractors check theirs,
+        :func:`ride_vo.features.base.to_gray_uint8`) -> (network input [1,1,h,w] float32,
+        image (w,h), net (w,h))."""
+        img = to_gray_uint8(image)
         h, w = img.shape
+        nw, nh = self.network_size((w, h))
+        if (nw, nh) != (w, h):
+            interp = cv2.INTER_AREA if nw < w and nh < h else cv2.INTER_LINEAR
+            img = cv2.resize(img, (nw, nh), interpolation=interp)
+        x = img.astype(np.float32) * np.float32(self._scale)
+        if self._mean != 0.0 or self._std != 1.0:
+            x = (x - np.float32(self._mean)) / np.float32(self._std)
+        return x[None, None], (w, h), (nw, nh)
+
+    def network_size(self, image_size: tuple[int, int]) -> tuple[int, int]:
+        """The network input (w, h) for an image of ``image_size`` (w, h); an InputError
+        when it is empty or too small for the network's border."""
+        w, h = image_size
+        if h == 0 or w == 0:
+            raise InputError(f"image {w}x{h} is empty")
         nw, nh = net_input_size((w, h), self.input_size, self.input_scale)
         if nw <= 2 * self.border or nh <= 2 * self.border:
             raise InputError(
                 f"image {w}x{h} (network input {nw}x{nh}) is too small for {self.name}: "
                 f"needs more than {2 * self.border} px per side"
             )
-        if (nw, nh) != (w, h):
-            interp = cv2.INTER_AREA if nw < w and nh < h else cv2.INTER_LINEAR
-            img = cv2.resize(img, (nw, nh), interpolation=interp)
-        if img.dtype == np.uint8:
-            x = img.astype(np.float32) * np.float32(self._scale)
-        else:
-            x = img.astype(np.float32)  # float images are taken as already in [0, 1]
-        if self._mean != 0.0 or self._std != 1.0:
-            x = (x - np.float32(self._mean)) / np.float32(self._std)
-        return x[None, None], (w, h), (nw, nh)
+        return nw, nh
 
     def run_network(self, x: np.ndarray) -> list[np.ndarray]:
         return self.session.run(None, {"image": x})
@@ -640,7 +644,22 @@ class RideExtractor:
         return res
 
     def __call__(self, image: np.ndarray) -> Features:
-        score, rows, cols, vals, raw, outs, image_size, net_size = self._keypoints_and_raw(image)
+        """Features of a uint8 gray, BGR or BGRA image (:func:`to_gray_uint8`'s check).
+
+        An empty image, or a uniform one (a single grey level: a black frame, a lens cap),
+        gives no features, as SIFT, ORB and AKAZE give none: its score map is flat, and
+        top-k of a flat map would be ``max_keypoints`` arbitrary pixels of one score, whose
+        descriptors all look alike. The test is on the image, not the map:
+        :func:`select_keypoints` keeps whole plateaus by design, and an untrained network's
+        map can be flat on any image."""
+        gray = to_gray_uint8(image)
+        size = (gray.shape[1], gray.shape[0])
+        if gray.size == 0:
+            return Features.empty(self.descriptor_dim, size)
+        self.network_size(size)  # too small: refused, uniform or not
+        if gray.min() == gray.max():
+            return Features.empty(self.descriptor_dim, size)
+        score, rows, cols, vals, raw, outs, image_size, net_size = self._keypoints_and_raw(gray)
         if raw is not None:
             if self.equivariant:
                 orient, desc = align_sparse(raw, self.group_order, self.alignment)
