@@ -345,3 +345,122 @@ def test_cli_export_refuses_to_calibrate_on_evaluation_frames(tmp_path, capsys, 
                         "1-100")  # fmt: skip
         assert not any(models.iterdir())
     assert len(calibration_images(tmp_path / "scared_d9_640", "1-100", 8)) == 8
+
+
+def test_cli_export_refuses_an_output_that_is_not_an_onnx_name(tmp_path, capsys):
+    """``-o net.bin`` beside net.onnx used to write net.json (net.onnx's sidecar) and delete
+    net.onnx's split: an extractor then loaded one graph with another's metadata."""
+    d = tmp_path / "ex3"
+    assert cli_main(["export", "--random", "ride-tiny", "-o", str(d / "net.onnx")]) == 0
+    capsys.readouterr()
+    before = _files(d)
+    assert cli_main(["export", "--random", "silk-tiny", "-o", str(d / "net.bin")]) == 2
+    _one_line_error(capsys, "net.bin", "must end in .onnx")
+    for name in ("net.trunk.onnx", "net.head.onnx"):  # another model's split file
+        assert cli_main(["export", "--random", "silk-tiny", "-o", str(d / name)]) == 2
+        _one_line_error(capsys, name, "split file", "net.onnx")
+    (tmp_path / "f.onnx").mkdir()
+    assert cli_main(["export", "--random", "silk-tiny", "-o", str(tmp_path / "f.onnx")]) == 2
+    _one_line_error(capsys, "f.onnx", "is a folder")
+    assert _files(d) == before
+    with pytest.raises(InputError, match="must end in .onnx"):
+        ex.export_random("silk-tiny", d / "net.bin")
+    assert _files(d) == before
+
+
+def test_cli_export_replaces_an_existing_model_only_with_overwrite_and_says_so(
+    tmp_path, capsys, monkeypatch
+):
+    """Without -o the export goes to the model folder (by default the shipped models):
+    replacing a model there, and removing its int8 copy, needs --overwrite, and the files
+    replaced or removed are named."""
+    models = tmp_path / "models"
+    models.mkdir()
+    monkeypatch.setenv("RIDE_VO_MODEL_DIR", str(models))
+    names = ["ride-tiny.onnx", "ride-tiny.json", "ride-tiny.int8.onnx", "ride-tiny.int8.json"]
+    for name in names + ["other.onnx", "other.json"]:
+        (models / name).write_text(f"existing {name}\n")
+    before = _files(models)
+    assert cli_main(["export", "--random", "ride-tiny"]) == 2
+    _one_line_error(capsys, *names, "--overwrite")
+    assert _files(models) == before
+    assert cli_main(["export", "--random", "ride-tiny", "--overwrite"]) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert last == (
+        f"replaced ride-tiny.onnx, ride-tiny.json in {models}; "
+        f"removed ride-tiny.int8.onnx, ride-tiny.int8.json in {models}"
+    )
+    assert (models / "ride-tiny.trunk.onnx").is_file()
+    assert not (models / "ride-tiny.int8.onnx").exists()
+    assert _files(models)["other.onnx"] == before["other.onnx"]
+    # an export into a fresh place needs no --overwrite and reports nothing replaced
+    assert cli_main(["export", "--random", "ride-tiny", "-o", str(tmp_path / "new.onnx")]) == 0
+    assert "replaced" not in capsys.readouterr().out
+
+
+def test_cli_export_int8_of_an_onnx_input_replaces_an_int8_copy_only_with_overwrite(
+    tmp_path, capsys, calibration_folder
+):
+    src = ex.export_random("ride-tiny", tmp_path / "m.onnx")
+    args = ["export", str(src), "--int8", str(calibration_folder), "--calibration-frames", "1-3"]
+    assert cli_main(args) == 0
+    out = capsys.readouterr().out
+    assert "replaced m.trunk.onnx, m.trunk.json, m.head.onnx" in out  # its own split, redone
+    assert "calibrated on 3 frames" in out  # the default 8, of the 3 there are
+    before = _files(tmp_path)
+    assert cli_main(args) == 2
+    _one_line_error(capsys, "m.int8.onnx", "m.int8.trunk.onnx", "--overwrite")
+    assert _files(tmp_path) == before
+    # -o onto another model is refused alike
+    other = ex.export_random("silk-tiny", tmp_path / "o" / "other.onnx")
+    before = _files(tmp_path)
+    assert cli_main([*args, "-o", str(other)]) == 2
+    _one_line_error(capsys, "other.onnx", "other.json", "--overwrite")
+    assert _files(tmp_path) == before
+    assert cli_main([*args, "--overwrite"]) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    split, int8 = "m.trunk.onnx, m.trunk.json, m.head.onnx", "m.int8.onnx, m.int8.json"
+    assert last == f"replaced {split}, {int8}, m.int8.trunk.onnx, m.int8.trunk.json in {tmp_path}"
+
+
+def test_cli_export_says_a_checkpoint_that_is_a_folder_is_a_folder(tmp_path, capsys):
+    (tmp_path / "ex").mkdir()
+    assert cli_main(["export", str(tmp_path / "ex"), "-o", str(tmp_path / "x.onnx")]) == 2
+    _one_line_error(capsys, "is a folder", "checkpoint", ".pt")
+    (tmp_path / "d.onnx").mkdir()
+    assert cli_main(["export", str(tmp_path / "d.onnx")]) == 2
+    _one_line_error(capsys, "d.onnx", "is a folder")
+    assert not (tmp_path / "x.onnx").exists()
+
+
+@pytest.mark.parametrize(
+    "source, extra, words",
+    [
+        ("random", ["--calibration-count", "3"], ["--calibration-count", "--int8 only"]),
+        ("random", ["--calibration-frames", "1-3"], ["--calibration-frames", "--int8 only"]),
+        ("tiny", ["--calibration-size", "0"], ["--calibration-size", "--int8 only"]),
+        ("random", ["--calibration-method", "entropy"], ["--calibration-method", "--int8 only"]),
+        ("random", ["--int8", "{calib}", "--calibration-count", "1000"], ["1000", "1-100"]),
+        ("tiny", ["--seed", "3"], ["--seed", "--random only"]),
+        ("onnx", ["--opset", "18"], ["--opset", "no effect on an .onnx input"]),
+        ("onnx", ["--layout", "dense"], ["--layout", "no effect on an .onnx input"]),
+        ("onnx", ["--std", "2"], ["--std", "no effect on an .onnx input"]),
+    ],
+)
+def test_cli_export_refuses_options_that_would_have_no_effect(
+    tmp_path, capsys, tiny_checkpoint, calibration_folder, source, extra, words
+):
+    """An option that the export would ignore (a calibration option without --int8, a seed
+    without --random, a graph option with an .onnx input), or a --calibration-count above
+    the frames of --calibration-frames, is refused before anything is written."""
+    src = ex.export_random("ride-tiny", tmp_path / "m.onnx", sparse_head=False)
+    extra = [a.format(calib=calibration_folder) for a in extra]
+    args = {
+        "random": ["--random", "ride-tiny", "-o", str(tmp_path / "out.onnx")],
+        "tiny": [str(tiny_checkpoint), "-o", str(tmp_path / "out.onnx")],
+        "onnx": [str(src)],
+    }[source]
+    before = _files(tmp_path)
+    assert cli_main(["export", *args, *extra]) == 2
+    _one_line_error(capsys, *words)
+    assert _files(tmp_path) == before

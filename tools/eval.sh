@@ -68,7 +68,7 @@ if [ "${1:-}" = quick ]; then
     *.onnx) NAME=$(.venv/bin/python -c "import json,sys;print(json.load(open(sys.argv[1][:-5]+'.json'))['name'])" "$CK") || exit 2
             cp "$CK" "$QOUT/model/$NAME.onnx"; cp "${CK%.onnx}.json" "$QOUT/model/$NAME.json" ;;
     *) NAME=$(.venv/bin/python -c "import sys,torch;print(torch.load(sys.argv[1],weights_only=False)['config']['name'])" "$CK") || exit 2
-       .venv/bin/ride-vo export "$CK" -o "$QOUT/model/$NAME.onnx" >/dev/null || exit 2 ;;
+       .venv/bin/ride-vo export "$CK" -o "$QOUT/model/$NAME.onnx" --overwrite >/dev/null || exit 2 ;;
   esac
   RIDE_VO_MODEL_DIR=$QOUT/model .venv/bin/ride-vo eval rotation "$DATA/scared_d9_640" \
     --frames 101-191 --count 3 --angle-step 15 --features "$NAME" --alignment argmax continuous peak \

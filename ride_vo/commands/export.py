@@ -15,32 +15,39 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "-o",
         "--output",
-        help="output .onnx path (default <config>.onnx where the extractors load from: "
-        "$RIDE_VO_MODEL_DIR, else the package's ride_vo/models/); with an .onnx CHECKPOINT "
-        "the path of its --int8 copy (its split is written beside it)",
+        help="output path, ending in .onnx (default <config>.onnx where the extractors load "
+        "from: $RIDE_VO_MODEL_DIR, else the package's ride_vo/models/); with an .onnx "
+        "CHECKPOINT the path of its --int8 copy (its split is written beside it). Its "
+        "sidecar, split and int8 copy are named from its stem (<stem>.json, "
+        "<stem>.trunk.onnx, <stem>.head.onnx, <stem>.int8.onnx ...)",
+    )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing model at the output (and remove its int8 copy, which "
+        "would be stale); without it such an export is refused. The files replaced or "
+        "removed are listed",
     )
     p.add_argument(
         "--random",
         metavar="CONFIG",
         help="export random weights of CONFIG instead of a checkpoint (tests, benchmarks)",
     )
-    p.add_argument("--seed", type=int, default=0, help="seed for --random (default 0)")
+    p.add_argument("--seed", type=int, help="seed for --random (default 0)")
     p.add_argument(
         "--layout",
         choices=["raw", "dense"],
-        default="raw",
         help="graph outputs: raw = score + unaligned fields, aligned in numpy at the keypoints "
         "(default, fastest); dense = score + orientation + aligned descriptors per pixel",
     )
     p.add_argument(
         "--opset",
         type=int,
-        default=17,
         help="ONNX opset (default 17): from 17 up to the highest that the installed "
         "torch's (TorchScript) exporter supports",
     )
-    p.add_argument("--mean", type=float, default=0.0, help="input mean after /255 (default 0)")
-    p.add_argument("--std", type=float, default=1.0, help="input std after /255, > 0 (default 1)")
+    p.add_argument("--mean", type=float, help="input mean after /255 (default 0)")
+    p.add_argument("--std", type=float, help="input std after /255, > 0 (default 1)")
     p.add_argument(
         "--int8",
         metavar="IMAGES",
@@ -52,7 +59,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--calibration-frames",
-        default="1-100",
         help="int8 calibration frames: FIRST-LAST (1-based, in file-name order) of IMAGES "
         "(default 1-100); evaluation frames (those `ride-vo train` refuses, e.g. 101-191 of "
         "scared_d9_640) are refused",
@@ -60,19 +66,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--calibration-count",
         type=int,
-        default=8,
-        help="calibration frames, spread evenly over --calibration-frames (default 8)",
+        help="calibration frames, spread evenly over --calibration-frames (default 8, or "
+        "all of them where there are fewer; more than there are is refused)",
     )
     p.add_argument(
         "--calibration-method",
         choices=["minmax", "percentile", "entropy"],
-        default="minmax",
         help="int8 activation ranges: minmax (default), percentile (99.999th) or entropy",
     )
     p.add_argument(
         "--calibration-size",
         type=int,
-        default=320,
         help="longest side (px) the calibration frames are resized to, as the extractor "
         "will see them (default 320, the tracker's CPU input size; 0: native)",
     )
@@ -106,13 +110,44 @@ def max_opset() -> int | None:
     return int(value) if value is not None else None
 
 
-def check_arguments(args: argparse.Namespace) -> None:
-    """Every number of ``args`` in range (InputError naming the option), with --int8 its
-    calibration options too, before anything is read or written."""
+#: options that act only with --int8, and their defaults (None in args: not given)
+INT8_DEFAULTS = {
+    "calibration_frames": "1-100",
+    "calibration_count": 8,
+    "calibration_method": "minmax",
+    "calibration_size": 320,
+}
+#: options of the exported graph (no effect on an .onnx input), and their defaults
+GRAPH_DEFAULTS = {"layout": "raw", "opset": MIN_OPSET, "mean": 0.0, "std": 1.0}
+
+
+def check_arguments(args: argparse.Namespace, onnx_input: bool = False) -> None:
+    """Every option of ``args`` has an effect here (InputError naming one that has none)
+    and is in range, with --int8 its calibration options too, before anything is read
+    or written; options not given get their defaults."""
     import math
 
     from ride_vo.errors import InputError
 
+    def given(names) -> list[str]:
+        return ["--" + n.replace("_", "-") for n in names if getattr(args, n, None) is not None]
+
+    if args.int8 is None and given(INT8_DEFAULTS):
+        raise InputError(
+            f"export: {given(INT8_DEFAULTS)[0]} applies to --int8 only (the int8 copy's "
+            "calibration): add --int8 IMAGES or drop it"
+        )
+    if onnx_input and given(GRAPH_DEFAULTS):
+        raise InputError(
+            f"export: {given(GRAPH_DEFAULTS)[0]} has no effect on an .onnx input (its graph "
+            "is split or quantised as it is): drop it"
+        )
+    if args.seed is not None and args.random is None:
+        raise InputError("export: --seed applies to --random only: drop it")
+    count_given = args.calibration_count is not None
+    for name, value in {**INT8_DEFAULTS, **GRAPH_DEFAULTS, "seed": 0}.items():
+        if getattr(args, name, None) is None:
+            setattr(args, name, value)
     if not math.isfinite(args.mean):
         raise InputError(f"export: --mean {args.mean:g}: must be a finite number")
     if not (math.isfinite(args.std) and args.std > 0):
@@ -131,7 +166,86 @@ def check_arguments(args: argparse.Namespace) -> None:
             f"export: --calibration-size {args.calibration_size}: must be 0 (native) or a "
             "longest side in px"
         )
-    frames_range(args.calibration_frames)
+    first, last = frames_range(args.calibration_frames)
+    if count_given and args.calibration_count > last - first + 1:
+        raise InputError(
+            f"export: --calibration-count {args.calibration_count}: --calibration-frames "
+            f"{args.calibration_frames} holds {last - first + 1} frames only: give at most "
+            "that many, or a wider range"
+        )
+
+
+def model_files(onnx_path: Path) -> dict[str, Path]:
+    """Every file of the model ``<stem>.onnx`` by role, each named from its stem (the one
+    place that names them): its sidecar, trunk/head split, int8 copy and its trunk."""
+    p = Path(onnx_path)
+    d, s = p.parent, p.stem
+    return {
+        "model": p,
+        "sidecar": d / f"{s}.json",
+        "trunk": d / f"{s}.trunk.onnx",
+        "trunk_sidecar": d / f"{s}.trunk.json",
+        "head": d / f"{s}.head.onnx",
+        "int8": d / f"{s}.int8.onnx",
+        "int8_sidecar": d / f"{s}.int8.json",
+        "int8_trunk": d / f"{s}.int8.trunk.onnx",
+        "int8_trunk_sidecar": d / f"{s}.int8.trunk.json",
+    }
+
+
+SPLIT = ("trunk", "trunk_sidecar", "head")
+
+
+def check_output(path: Path) -> Path:
+    """``path`` as an output model: a ``<stem>.onnx`` name that is not another model's
+    split file, not a folder (its companions are named from the stem: :func:`model_files`)."""
+    from ride_vo.errors import InputError
+
+    if path.suffix != ".onnx":
+        raise InputError(
+            f"export: -o {path}: the output must end in .onnx (its sidecar, split and int8 "
+            "copy are written beside it as <stem>.json, <stem>.trunk.onnx, ...)"
+        )
+    if path.name.endswith((".trunk.onnx", ".head.onnx")):
+        raise InputError(
+            f"export: -o {path}: names a trunk/head split file of the model "
+            f"{path.name.rsplit('.', 2)[0]}.onnx; choose another name"
+        )
+    if path.is_dir():
+        raise InputError(f"export: -o {path}: is a folder; give the .onnx file to write")
+    return path
+
+
+def _names(paths: list[Path]) -> str:
+    folders = {p.parent for p in paths}
+    if len(folders) == 1:
+        return f"{', '.join(p.name for p in paths)} in {folders.pop()}"
+    return ", ".join(str(p) for p in paths)
+
+
+def check_replacing(guarded: list[Path], overwrite: bool) -> None:
+    """InputError naming the existing files of ``guarded`` (another model's, which the
+    export would replace or remove) unless ``overwrite``."""
+    from ride_vo.errors import InputError
+
+    existing = [p for p in guarded if p.exists()]
+    if existing and not overwrite:
+        raise InputError(
+            f"export: would replace or remove the existing {_names(existing)}: add "
+            "--overwrite to replace that model, or give -o another path"
+        )
+
+
+def report_replaced(existing: list[Path]) -> None:
+    """One line naming which of the files that existed before the export it replaced and
+    which it removed."""
+    replaced = [p for p in existing if p.exists()]
+    removed = [p for p in existing if not p.exists()]
+    parts = [
+        f"{verb} {_names(ps)}" for verb, ps in (("replaced", replaced), ("removed", removed)) if ps
+    ]
+    if parts:
+        print("; ".join(parts))
 
 
 def frames_range(frames: str) -> tuple[int, int]:
@@ -195,14 +309,16 @@ def main(args: argparse.Namespace) -> int:
         return 0
     if (args.checkpoint is None) == (args.random is None):
         raise InputError("export: give either a CHECKPOINT or --random CONFIG")
-    check_arguments(args)
     onnx_input = args.checkpoint is not None and str(args.checkpoint).endswith(".onnx")
+    check_arguments(args, onnx_input)
     if onnx_input:
         if args.int8 is None and not args.sparse_head:
             raise InputError(
                 "export: an .onnx input is only for --int8 (quantising it) or splitting it"
             )
         src = Path(args.checkpoint)
+        if src.is_dir():
+            raise InputError(f"export: {src}: is a folder; expected an exported .onnx model")
         if not src.is_file():
             raise InputError(f"export: {src}: no such file")
         if args.int8 is None and args.output is not None:
@@ -225,18 +341,33 @@ def main(args: argparse.Namespace) -> int:
                 f"export: --opset {args.opset}: the installed torch exports opsets "
                 f"{MIN_OPSET}-{high} only"
             )
+    if args.output is not None:
+        check_output(Path(args.output))
     # every --int8 argument and calibration frame before anything is written: a bad one
     # must not leave the fp32 model (by default the package's own) overwritten
     frames = read_calibration_frames(args) if args.int8 is not None else None
     if onnx_input:
         # the frames as the extractor of this model sees them (refuses too small ones)
         inputs = calibration_inputs(src, args, frames) if frames is not None else None
-        if args.sparse_head and args.output is None:
+        split = args.sparse_head and args.output is None
+        touched = [model_files(src)[r] for r in SPLIT] if split else []  # its own, derived
+        if frames is not None:
+            q = Path(args.output) if args.output else int8_path(src)
+            guarded = [model_files(q)[r] for r in ("model", "sidecar", "trunk", "trunk_sidecar")]
+            head = model_files(src)["head"]
+            copy = q.parent / head.name
+            if args.sparse_head and copy.resolve() != head.resolve():
+                if not (copy.is_file() and head.is_file() and same_bytes(copy, head)):
+                    guarded.append(copy)
+            check_replacing(guarded, args.overwrite)
+            touched += guarded
+        existing = [p for p in touched if p.exists()]
+        if split:
             split_model(src)
         if frames is not None:
-            out = Path(args.output) if args.output else None
-            out = quantize_model(src, args, out, frames, inputs)
-            print(f"wrote {out} and {out.with_suffix('.json')}")
+            out = quantize_model(src, args, q, frames, inputs)
+            print(f"wrote {out} and {out.with_suffix('.json')} ({calibrated(args, frames)})")
+        report_replaced(existing)
         return 0
     from ride_vo.features import default_model_path
     from ride_vo.ride import export as ex
@@ -247,41 +378,42 @@ def main(args: argparse.Namespace) -> int:
             cfg = get_config(args.random)
         except ValueError as exc:
             raise InputError(f"export: --random: {exc}") from None
-        if frames is not None:
-            check_calibration_size(frames, args.calibration_size, cfg.border, cfg.name)
-        out = Path(args.output) if args.output else default_model_path(cfg.name)
-        ex.export_random(
-            cfg,
-            out,
-            seed=args.seed,
-            layout=args.layout,
-            opset=args.opset,
-            mean=args.mean,
-            std=args.std,
-            sparse_head=args.sparse_head,
-        )
+        model = None
     else:
         model = ex.load_checkpoint(args.checkpoint)
         cfg = model.config
-        if frames is not None:
-            check_calibration_size(frames, args.calibration_size, cfg.border, cfg.name)
-        out = Path(args.output) if args.output else default_model_path(cfg.name)
+    if frames is not None:
+        check_calibration_size(frames, args.calibration_size, cfg.border, cfg.name)
+    out = Path(args.output) if args.output else default_model_path(cfg.name)
+    # what the export writes or removes of a model already there: all its files (its
+    # split only where a new one is written)
+    new_split = args.sparse_head and args.layout == "raw"
+    touched = [p for r, p in model_files(out).items() if new_split or r not in SPLIT]
+    check_replacing(touched, args.overwrite)
+    existing = [p for p in touched if p.exists()]
+    graph = {"layout": args.layout, "opset": args.opset, "mean": args.mean, "std": args.std}
+    if model is None:
+        ex.export_random(cfg, out, seed=args.seed, sparse_head=args.sparse_head, **graph)
+    else:
         info = {"checkpoint": str(args.checkpoint)}
-        ex.export_onnx(
-            model,
-            out,
-            layout=args.layout,
-            opset=args.opset,
-            mean=args.mean,
-            std=args.std,
-            training=info,
-            sparse_head=args.sparse_head,
-        )
+        ex.export_onnx(model, out, training=info, sparse_head=args.sparse_head, **graph)
     print(f"wrote {out} and {ex.sidecar_path(out)}")
     if args.int8 is not None:
         q = quantize_model(out, args, None, frames)
-        print(f"wrote {q} and {q.with_suffix('.json')}")
+        print(f"wrote {q} and {q.with_suffix('.json')} ({calibrated(args, frames)})")
+    report_replaced(existing)
     return 0
+
+
+def same_bytes(a: Path, b: Path) -> bool:
+    return a.read_bytes() == b.read_bytes()
+
+
+def calibrated(args: argparse.Namespace, frames: list) -> str:
+    """How many frames the int8 copy was calibrated on, for the line that says it is written."""
+    return (
+        f"calibrated on {len(frames)} frames of {args.int8}, spread over {args.calibration_frames}"
+    )
 
 
 def split_model(src: Path) -> bool:
@@ -308,7 +440,7 @@ def split_model(src: Path) -> bool:
 
 def int8_path(fp32_path: Path) -> Path:
     """``x.onnx`` -> ``x.int8.onnx`` (sidecar ``x.int8.json``)."""
-    return fp32_path.with_name(fp32_path.stem + ".int8.onnx")
+    return model_files(fp32_path)["int8"]
 
 
 CALIBRATION_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif")

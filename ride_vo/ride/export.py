@@ -95,6 +95,11 @@ def save_checkpoint(
 def read_checkpoint(path: str | Path) -> dict:
     """The raw checkpoint dict; InputError when the file is missing or not a checkpoint."""
     path = Path(path)
+    if path.is_dir():
+        raise InputError(
+            f"checkpoint {path}: is a folder; expected a checkpoint file (the .pt that "
+            "`ride-vo train` writes)"
+        )
     if not path.is_file():
         raise InputError(f"checkpoint {path}: no such file")
     try:
@@ -260,7 +265,9 @@ def sidecar_dict(
 
 
 def sidecar_path(onnx_path: str | Path) -> Path:
-    return Path(onnx_path).with_suffix(".json")
+    from ride_vo.commands.export import model_files
+
+    return model_files(Path(onnx_path))["sidecar"]
 
 
 def export_onnx(
@@ -283,11 +290,16 @@ def export_onnx(
     tracing input; any size >= 2*border+1 works at run time. sparse_head: for the raw
     layout, also write the trunk/head split (:func:`write_sparse_head`).
     """
+    from ride_vo.commands.export import model_files
+
     if layout not in OUTPUT_LAYOUTS:
         raise ValueError(f"layout must be one of {sorted(OUTPUT_LAYOUTS)}, not {layout!r}")
+    out_path = Path(out_path)
+    if out_path.suffix != ".onnx":
+        # its companions are named from its stem: x.bin's sidecar would be x.onnx's
+        raise InputError(f"export {out_path}: the output must end in .onnx")
     plain, cfg, info = plain_network(model_or_checkpoint)
     info.update(training or {})
-    out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     wrapper = _ExportWrapper(plain, cfg, layout).eval()
     w, h = sample_size
@@ -314,10 +326,9 @@ def export_onnx(
     side = sidecar_dict(cfg, layout, mean, std, info, opset)
     sidecar_path(out_path).write_text(json.dumps(side, indent=2) + "\n")
     # an int8 copy quantised from the file this export replaces is stale now
-    q = out_path.with_name(out_path.stem + ".int8.onnx")
-    for stale in (q, q.with_suffix(".json"), q.with_name(q.stem + ".trunk.onnx")):
-        stale.unlink(missing_ok=True)
-    q.with_name(q.stem + ".trunk.json").unlink(missing_ok=True)
+    files = model_files(out_path)
+    for role in ("int8", "int8_sidecar", "int8_trunk", "int8_trunk_sidecar"):
+        files[role].unlink(missing_ok=True)
     if sparse_head and layout == "raw":
         write_sparse_head(out_path)
     return out_path
