@@ -187,3 +187,28 @@ def test_bad_inputs() -> None:
         ex(np.zeros((10, 10, 2), np.uint8))
     with pytest.raises(InputError):
         load_extractor("orb", no_such_option=3)
+
+
+@pytest.mark.parametrize("name", CLASSICAL)
+def test_options_of_the_wrong_type_are_named(name: str) -> None:
+    """Options of the wrong type gave TypeError / ValueError / UFuncTypeError, some only
+    at the first image; now an InputError naming the option, when the extractor is made."""
+    for option, value in [
+        ("max_keypoints", "a"),
+        ("max_keypoints", 1.5),
+        ("max_keypoints", True),
+        ("input_size", "320"),
+        ("input_size", 0),
+        ("input_size", (320, "a")),
+        ("nms_radius", "a"),
+        ("border_margin", float("nan")),
+        ("score_threshold", "x"),
+        ("threads", "2"),
+        ("threads", 0),
+        ("threads", -1),
+    ]:
+        with pytest.raises(InputError, match=f"^{option}: "):
+            load_extractor(name, **{option: value})
+    img = blob_image()
+    for ok in ({"max_keypoints": np.int64(5)}, {"input_size": [120, 96]}, {"threads": None}):
+        assert len(load_extractor(name, **ok)(img)) > 0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -177,3 +178,33 @@ def test_a_uniform_image_has_no_learned_keypoints(name, packaged_models) -> None
     img = np.zeros((96, 128), np.uint8)
     img[40:60, 50:80] = 200  # one bright patch: corners to find
     assert len(ex(img)) > 0
+
+
+def test_extractor_names_and_learned_options_of_the_wrong_type(packaged_models) -> None:
+    """load_extractor(None) / (5) gave AttributeError 'strip'; ride-p's max_keypoints="a"
+    a ValueError; threads=-1 was taken while ORB refused 0; a provider given as one string
+    was split into letters."""
+    for name in (None, 5):
+        with pytest.raises(InputError, match="expected a string.*choose from ride,.*orb"):
+            load_extractor(name)
+    for option, value in [
+        ("max_keypoints", "a"),
+        ("input_size", "320"),
+        ("input_size", -1),
+        ("nms_radius", "a"),
+        ("border_margin", 1.5),
+        ("score_threshold", "x"),
+        ("threads", 0),
+        ("threads", -1),
+        ("providers", 5),
+        ("providers", ["CPUExecutionProvider", 5]),
+    ]:
+        with pytest.raises(InputError, match=f"^{option}: "):
+            load_extractor("ride-p", **{option: value})
+    with pytest.raises(InputError, match="threads: must be >= 1 or None, got 0"):
+        load_extractor("orb", threads=0)  # the same rule, and message, for both kinds
+    with warnings.catch_warnings():  # onnxruntime warns of each unknown provider ("C", ...)
+        warnings.simplefilter("error")
+        ex = load_extractor("ride-p", providers="CPUExecutionProvider", threads=1)
+    assert ex.session.get_providers() == ["CPUExecutionProvider"]
+    assert len(load_extractor("ride-p", max_keypoints=None, threads=None)(blob_image())) > 0

@@ -17,8 +17,12 @@ and its JSON sidecar in :func:`model_dir`, written by ``ride-vo train`` + ``ride
 ``ride-t``, ``ride-p`` and ``silk-t`` ship inside the package, in :func:`packaged_model_dir`) and
 ``sift``, ``orb``, ``akaze`` (OpenCV). Common options: ``max_keypoints`` (default 10000), ``input_size`` (resize the
 longest side to this many px before extraction; keypoints are still returned in the
-given image's pixels), ``nms_radius``, ``subpixel`` (learned), ``border_margin``, ``score_threshold``, ``threads``.
-Learned extractors also take ``model_path`` and ``providers`` (onnxruntime); classical ones
+given image's pixels), ``nms_radius``, ``subpixel`` (learned), ``border_margin``, ``score_threshold``, ``threads``
+(None: the library's default, else >= 1; 0 is refused by all, as it means "default" to
+onnxruntime but "no threading" to OpenCV). An option of the wrong type is an InputError
+naming it.
+Learned extractors also take ``model_path`` and ``providers`` (onnxruntime: a list of
+provider names, or one name); classical ones
 pass other keyword options to the OpenCV create function (e.g. ``fastThreshold`` for ORB)
 and SIFT takes ``rootsift``.
 
@@ -123,6 +127,10 @@ def load_extractor(name: str, **options: Any) -> Extractor:
     NotAvailableError when a learned model file (``<name>.onnx`` in :func:`model_dir`, or
     ``model_path=``) is missing.
     """
+    if not isinstance(name, str):
+        raise InputError(
+            f"extractor name: expected a string, got {name!r}; choose from {', '.join(NAMES)}"
+        )
     key = name.strip().lower()
     if key in CLASSICAL_NAMES:
         from ride_vo.features.classical import CLASSICAL

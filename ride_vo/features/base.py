@@ -35,6 +35,56 @@ def to_gray_uint8(image: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(image)
 
 
+def _is_int(v: object) -> bool:
+    return isinstance(v, int | np.integer) and not isinstance(v, bool | np.bool_)
+
+
+def option_int(name: str, value: object, least: int | None = None) -> int | None:
+    """An extractor's integer option (None stays None); an InputError naming it otherwise,
+    or when it is below ``least``."""
+    if value is None:
+        return None
+    if not _is_int(value):
+        raise InputError(f"{name}: expected an integer, got {value!r}")
+    if least is not None and value < least:
+        raise InputError(f"{name}: must be >= {least} or None, got {value!r}")
+    return int(value)
+
+
+def option_number(name: str, value: object) -> float | None:
+    """An extractor's real-valued option (None stays None); an InputError naming it when it
+    is not a finite number."""
+    if value is None:
+        return None
+    ok = _is_int(value) or isinstance(value, float | np.floating)
+    if not ok or not np.isfinite(value):
+        raise InputError(f"{name}: expected a finite number, got {value!r}")
+    return float(value)
+
+
+def option_input_size(value: object) -> int | tuple[int, int] | None:
+    """``input_size``: None (the image's own size), an integer >= 1 (the longest side, px)
+    or a pair (width, height) of them; an InputError otherwise."""
+    if value is None:
+        return None
+    if _is_int(value) and value >= 1:
+        return int(value)
+    if isinstance(value, tuple | list) and len(value) == 2 and all(_is_int(v) for v in value):
+        if min(value) >= 1:
+            return int(value[0]), int(value[1])
+    raise InputError(
+        f"input_size: expected a number of pixels >= 1 (the longest side) or (width, height), "
+        f"got {value!r}"
+    )
+
+
+def option_threads(value: object) -> int | None:
+    """``threads``: None (the library's own default: onnxruntime one per physical core,
+    OpenCV its thread pool) or >= 1. 0 is refused rather than passed on, because it means
+    "default" to onnxruntime but "no threading" to OpenCV."""
+    return option_int("threads", value, least=1)
+
+
 @dataclass
 class Features:
     """Sparse features of one image.

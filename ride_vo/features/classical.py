@@ -19,6 +19,9 @@ pixels): ``border_margin`` (drop keypoints closer than this to the border, px),
 ``score_threshold`` (keep responses above it), ``nms_radius`` (greedy non-maximum
 suppression: keep the strongest keypoint within this radius, px), then the
 ``max_keypoints`` strongest (``None`` or <= 0: all), sorted by decreasing score.
+``threads``: OpenCV's threads while extracting (None: OpenCV's current setting; 0 is
+refused, as by the learned extractors: it would turn OpenCV's threading off, while it
+means "the default" to onnxruntime). An option of the wrong type is an InputError naming it.
 """
 
 from __future__ import annotations
@@ -30,7 +33,14 @@ import cv2
 import numpy as np
 
 from ride_vo.errors import InputError
-from ride_vo.features.base import Features, to_gray_uint8
+from ride_vo.features.base import (
+    Features,
+    option_input_size,
+    option_int,
+    option_number,
+    option_threads,
+    to_gray_uint8,
+)
 
 DEFAULT_MAX_KEYPOINTS = 10000
 MIN_SIDE = 8  # images with a shorter side give no features
@@ -107,16 +117,15 @@ class ClassicalExtractor:
         threads: int | None = None,
         **cv_options: Any,
     ) -> None:
+        max_keypoints = option_int("max_keypoints", max_keypoints)
         if max_keypoints is not None and max_keypoints <= 0:
             max_keypoints = None  # as RideExtractor: <= 0 means all
-        if threads is not None and threads < 1:
-            raise InputError(f"threads: must be >= 1 or None, got {threads}")
         self.max_keypoints = max_keypoints
-        self.input_size = input_size
-        self.nms_radius = float(nms_radius)
-        self.border_margin = float(border_margin)
-        self.score_threshold = score_threshold
-        self.threads = threads
+        self.input_size = option_input_size(input_size)
+        self.nms_radius = option_number("nms_radius", nms_radius) or 0.0
+        self.border_margin = option_number("border_margin", border_margin) or 0.0
+        self.score_threshold = option_number("score_threshold", score_threshold)
+        self.threads = option_threads(threads)
         bad = sorted(set(cv_options) & set(self._reserved))
         if bad:
             raise InputError(f"{self.name}: set {bad[0]!r} through the extractor's options")

@@ -47,7 +47,14 @@ import cv2
 import numpy as np
 
 from ride_vo.errors import InputError, NotAvailableError
-from ride_vo.features.base import Features, to_gray_uint8
+from ride_vo.features.base import (
+    Features,
+    option_input_size,
+    option_int,
+    option_number,
+    option_threads,
+    to_gray_uint8,
+)
 
 
 def read_sidecar(model_path: str | Path) -> dict:
@@ -472,8 +479,10 @@ class RideExtractor:
     (:func:`subpixel_offsets`; off by default, as in SiLK and the paper's evaluation).
     border_margin: extra network-input px dropped at each side beyond the ``border``
     (18 px) the network never sees. score_threshold: keep score > threshold. threads:
-    onnxruntime intra-op threads. providers: onnxruntime providers (default CUDA when
-    available, else CPU). precision: ``"fp32"`` or ``"int8"`` (the statically quantised
+    onnxruntime intra-op threads, >= 1, or None for onnxruntime's default (one per physical
+    core); 0 is refused, as by the classical extractors (to OpenCV it means no threading).
+    providers: onnxruntime providers, a list or one name (default CUDA when available,
+    else CPU). precision: ``"fp32"`` or ``"int8"`` (the statically quantised
     ``<name>.int8.onnx`` beside ``model_path``, see :func:`precision_path`).
     sparse_head: where ``<file>.trunk.onnx`` sits beside the chosen model file (written by
     ``ride-vo export --sparse-head``, :mod:`ride_vo.ride.onnx_split`), run that trunk
@@ -504,6 +513,22 @@ class RideExtractor:
         sparse_head: bool = True,
         network_cache: NetworkCache | None = None,
     ) -> None:
+        # the options first: a wrong type is an InputError naming it, before the model loads
+        max_keypoints = option_int("max_keypoints", max_keypoints)
+        input_size = option_input_size(input_size)
+        nms_radius = option_int("nms_radius", nms_radius)
+        border_margin = option_int("border_margin", border_margin)
+        score_threshold = option_number("score_threshold", score_threshold)
+        threads = option_threads(threads)
+        if isinstance(providers, str):
+            providers = [providers]
+        if providers is not None and not (
+            isinstance(providers, list | tuple) and all(isinstance(p, str) for p in providers)
+        ):
+            raise InputError(
+                f"providers: expected an onnxruntime provider name or a list of them, "
+                f"got {providers!r}"
+            )
         path = precision_path(Path(model_path), precision)
         if sparse_head and not path.name.endswith(".trunk.onnx"):
             path = sparse_head_split(path) or path
@@ -537,13 +562,13 @@ class RideExtractor:
             head = self.model_path.with_name(str(self.meta.get("head_model", "")))
             self.head_session = make_session(head, 1, providers)
             self.head_kernel = int(self.meta.get("head_kernel", 5))
-        self.max_keypoints = int(max_keypoints)
+        self.max_keypoints = max_keypoints or 0  # None or <= 0: all
         self.input_size = input_size
         self.input_scale = check_input_scale(input_scale, input_size)
-        self.nms_radius = int(nms_radius)
+        self.nms_radius = nms_radius or 0
         self.subpixel = bool(subpixel)
-        self.border_margin = int(border_margin)
-        self.score_threshold = float(score_threshold)
+        self.border_margin = border_margin or 0
+        self.score_threshold = score_threshold or 0.0
         self.border = int(self.meta["border"])
         self.group_order = int(self.meta["group_order"])
         self.equivariant = bool(self.meta.get("equivariant", self.group_order > 1))
