@@ -529,3 +529,33 @@ def test_trajectory_header_states_columns_unit_order_and_segments(tmp_path):
     assert head[2].startswith("# 4 segments (tracking was lost 3 times)")
     shutil.copy(out / outputs.TRAJECTORY, tmp_path / "est_mm.txt")
     assert not read_ground_truth(tmp_path / "est_mm.txt").unit_mm  # the header's unit wins
+
+
+def test_track_checks_its_arguments(tmp_path):
+    """The Python API refuses bad arguments with an InputError, before any output."""
+    from ride_vo.errors import InputError
+
+    root, _ = make_sequence(tmp_path / "seq", n_frames=3)
+    seq = open_sequence(root)
+    cfg = TrackerConfig(features="orb", record=False)
+    (tmp_path / "afile").write_text("x")
+    for kwargs, why in [
+        ({"frames": range(1, 10)}, r"\[3, 4, 5\] outside the sequence's frames 0-2"),
+        ({"frames": range(-2, 2)}, "outside"),
+        ({"frames": [0, 1, 1]}, "must increase"),
+        ({"frames": 4}, "expected a range or a list"),
+        ({"frames": []}, "empty"),
+        ({"frames": [0.0, 1.0]}, "must be integers"),
+        ({"out_dir": None}, "out_dir must be a folder path"),
+        ({"out_dir": tmp_path / "afile"}, "exists and is not a folder"),
+        ({"config": "orb"}, "config must be a TrackerConfig or a dict"),
+        ({"config": TrackerConfig(max_keypoints="a")}, "max_keypoints 'a' must be int"),
+        ({"config": {"max_keypoints": "a"}}, "max_keypoints must be int"),
+    ]:
+        args = {"config": cfg, "out_dir": tmp_path / "out", **kwargs}
+        with pytest.raises(InputError, match=why):
+            track(seq, **args)
+        assert not (tmp_path / "out").exists()
+    # a path is opened as ride-vo run opens it
+    res = track(str(root), cfg, tmp_path / "by_path", frames=[0, 2])
+    assert res.summary["frames_processed"] == 2

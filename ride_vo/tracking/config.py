@@ -134,6 +134,8 @@ class TrackerConfig:
         """Override ``base`` (default: defaults) with a dict; unknown keys and values of the
         wrong type are an InputError (an int is taken where a float is expected)."""
         base = base or cls()
+        if not isinstance(d, dict):
+            raise InputError(f"tracker config: expected a mapping of settings, not {d!r}")
         names = {f.name for f in fields(cls)}
         not_names = [k for k in d if not isinstance(k, str)]
         if not_names:  # YAML reads `1: 2` as an int key
@@ -199,8 +201,20 @@ MAX_KEYPOINTS = 1_000_000
 
 
 def setting_problems(cfg: TrackerConfig) -> list[tuple[str, str]]:
-    """(setting, why) for each value of ``cfg`` outside its range or choices."""
+    """(setting, why) for each value of ``cfg`` of the wrong type, else outside its range
+    or choices."""
     out: list[tuple[str, str]] = []
+    hints = get_type_hints(TrackerConfig)
+    for f in fields(cfg):  # a TrackerConfig(...) built in Python has no type checks of its own
+        try:
+            checked_value(f.name, getattr(cfg, f.name), hints[f.name])
+        except InputError:
+            want = " or ".join(
+                "null" if t is type(None) else t.__name__ for t in _types(hints[f.name])
+            )
+            out.append((f.name, f"{getattr(cfg, f.name)!r} must be {want}"))
+    if out:  # the range checks below need values of the right type
+        return out
     for k, choices in CHOICES.items():
         v = getattr(cfg, k)
         if k in CASELESS and isinstance(v, str):  # where they are resolved, case is ignored
@@ -215,7 +229,6 @@ def setting_problems(cfg: TrackerConfig) -> list[tuple[str, str]]:
         (UNIT, lambda v: 0 <= v <= 1, "must be in [0, 1]"),
     ):
         out += [(k, f"{getattr(cfg, k)!r} {rule}") for k in names if not ok(getattr(cfg, k))]
-    hints = get_type_hints(TrackerConfig)
     for f in fields(cfg):
         v = getattr(cfg, f.name)
         if float in _types(hints[f.name]) and isinstance(v, float) and not math.isfinite(v):
@@ -360,6 +373,8 @@ def parse_frames(spec: str | None, n: int) -> range:
     """
     if not spec:
         return range(n)
+    if not isinstance(spec, str):
+        raise InputError(f"--frames {spec!r}: expected a string START:END or START:END:STEP")
     parts = spec.split(":")
     try:
         if len(parts) not in (2, 3):

@@ -441,19 +441,55 @@ def track(
     frames: range | None = None,
     progress: bool = False,
 ) -> TrackResult:
-    """Track ``sequence`` (a :class:`ride_vo.datasets.base.Sequence`) into ``out_dir``.
+    """Track ``sequence`` (a :class:`ride_vo.datasets.base.Sequence`, or a path that
+    :func:`ride_vo.datasets.open_sequence` opens) into ``out_dir``.
 
-    Writes trajectory.txt, keyframes.txt, points.ply, summary.json (and run.rrd when
-    ``config.record``) as it goes; returns the summary and per-frame records.
+    ``config``: a :class:`TrackerConfig` or a dict of its settings. ``frames``: increasing
+    0-based frame indices (a ``range`` or a list; default all). Writes trajectory.txt,
+    keyframes.txt, points.ply, summary.json (and run.rrd when ``config.record``) as it
+    goes; returns the summary and per-frame records. Bad arguments are an InputError.
     """
+    if isinstance(sequence, str | Path):
+        from ride_vo.datasets import open_sequence
+
+        sequence = open_sequence(sequence)
+    if isinstance(config, dict):
+        config = TrackerConfig.from_dict(config)
+    if config is not None and not isinstance(config, TrackerConfig):
+        raise InputError(f"track: config must be a TrackerConfig or a dict, not {config!r}")
+    if not isinstance(out_dir, str | Path) or str(out_dir) == "":
+        raise InputError(f"track: out_dir must be a folder path, not {out_dir!r}")
+    if Path(out_dir).exists() and not Path(out_dir).is_dir():
+        raise InputError(f"track: out_dir {out_dir} exists and is not a folder")
+    indices = checked_frames(frames, len(sequence))
     cfg = config or TrackerConfig()
     tr = Tracker(sequence, cfg, Path(out_dir), progress=progress)
-    tr.run(frames if frames is not None else range(len(sequence)))
+    tr.run(indices)
     stamps, poses = tr.posed()
     summary = json_roundtrip(Path(out_dir) / outputs.SUMMARY)
     res = TrackResult(Path(out_dir), summary, tr.frames, tr.keyframes)
     res._poses = (np.array(stamps), np.array(poses).reshape(-1, 4, 4))  # type: ignore[attr-defined]
     return res
+
+
+def checked_frames(frames: Any, n: int) -> range | list[int]:
+    """``frames`` (None: all ``n``) as increasing indices within [0, n); an InputError that
+    says what is wrong otherwise (``--frames`` strings: :func:`parse_frames`)."""
+    if frames is None:
+        return range(n)
+    if isinstance(frames, str | bytes) or not hasattr(frames, "__iter__"):
+        raise InputError(f"frames {frames!r}: expected a range or a list of frame indices")
+    idx = list(frames)
+    if not all(isinstance(i, int | np.integer) and not isinstance(i, bool) for i in idx):
+        raise InputError(f"frames: indices must be integers, not {idx[:5]!r}")
+    if not idx:
+        raise InputError(f"frames: empty, for a sequence of {n} frames")
+    bad = [int(i) for i in idx if not 0 <= i < n]
+    if bad:
+        raise InputError(f"frames: {bad[:3]} outside the sequence's frames 0-{n - 1}")
+    if any(b <= a for a, b in zip(idx, idx[1:])):
+        raise InputError("frames: indices must increase (each frame once, in order)")
+    return frames if isinstance(frames, range) else [int(i) for i in idx]
 
 
 def json_roundtrip(path: Path) -> dict[str, Any]:
