@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ride_vo.ride.onnx_split import SPLIT, model_files
+
 HELP = "export a RIDE checkpoint to ONNX (+ JSON sidecar) for torch-free inference"
 
 
@@ -173,27 +175,6 @@ def check_arguments(args: argparse.Namespace, onnx_input: bool = False) -> None:
             f"{args.calibration_frames} holds {last - first + 1} frames only: give at most "
             "that many, or a wider range"
         )
-
-
-def model_files(onnx_path: Path) -> dict[str, Path]:
-    """Every file of the model ``<stem>.onnx`` by role, each named from its stem (the one
-    place that names them): its sidecar, trunk/head split, int8 copy and its trunk."""
-    p = Path(onnx_path)
-    d, s = p.parent, p.stem
-    return {
-        "model": p,
-        "sidecar": d / f"{s}.json",
-        "trunk": d / f"{s}.trunk.onnx",
-        "trunk_sidecar": d / f"{s}.trunk.json",
-        "head": d / f"{s}.head.onnx",
-        "int8": d / f"{s}.int8.onnx",
-        "int8_sidecar": d / f"{s}.int8.json",
-        "int8_trunk": d / f"{s}.int8.trunk.onnx",
-        "int8_trunk_sidecar": d / f"{s}.int8.trunk.json",
-    }
-
-
-SPLIT = ("trunk", "trunk_sidecar", "head")
 
 
 def check_output(path: Path) -> Path:

@@ -265,7 +265,7 @@ def sidecar_dict(
 
 
 def sidecar_path(onnx_path: str | Path) -> Path:
-    from ride_vo.commands.export import model_files
+    from ride_vo.ride.onnx_split import model_files
 
     return model_files(Path(onnx_path))["sidecar"]
 
@@ -290,7 +290,7 @@ def export_onnx(
     tracing input; any size >= 2*border+1 works at run time. sparse_head: for the raw
     layout, also write the trunk/head split (:func:`write_sparse_head`).
     """
-    from ride_vo.commands.export import model_files
+    from ride_vo.ride.onnx_split import model_files
 
     if layout not in OUTPUT_LAYOUTS:
         raise ValueError(f"layout must be one of {sorted(OUTPUT_LAYOUTS)}, not {layout!r}")

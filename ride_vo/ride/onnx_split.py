@@ -35,14 +35,12 @@ def file_sha256(path: str | Path) -> str:
 
 def trunk_path(model_path: str | Path) -> Path:
     """``x.onnx`` -> ``x.trunk.onnx``."""
-    p = Path(model_path)
-    return p.with_name(p.stem + ".trunk.onnx")
+    return model_files(Path(model_path))["trunk"]
 
 
 def head_path(model_path: str | Path) -> Path:
     """``x.onnx`` -> ``x.head.onnx``."""
-    p = Path(model_path)
-    return p.with_name(p.stem + ".head.onnx")
+    return model_files(Path(model_path))["head"]
 
 
 def _producer(graph, name: str):
@@ -214,3 +212,24 @@ def split_descriptor_head(model_path: str | Path) -> tuple[Path, Path]:
     tmeta["split_from_sha256"] = file_sha256(model_path)  # a stale split is not used
     tp.with_suffix(".json").write_text(json.dumps(tmeta, indent=2) + "\n")
     return tp, hp
+
+
+def model_files(onnx_path: Path) -> dict[str, Path]:
+    """Every file of the model ``<stem>.onnx`` by role, each named from its stem (the one
+    place that names them): its sidecar, trunk/head split, int8 copy and its trunk."""
+    p = Path(onnx_path)
+    d, s = p.parent, p.stem
+    return {
+        "model": p,
+        "sidecar": d / f"{s}.json",
+        "trunk": d / f"{s}.trunk.onnx",
+        "trunk_sidecar": d / f"{s}.trunk.json",
+        "head": d / f"{s}.head.onnx",
+        "int8": d / f"{s}.int8.onnx",
+        "int8_sidecar": d / f"{s}.int8.json",
+        "int8_trunk": d / f"{s}.int8.trunk.onnx",
+        "int8_trunk_sidecar": d / f"{s}.int8.trunk.json",
+    }
+
+
+SPLIT = ("trunk", "trunk_sidecar", "head")  # the files a re-split replaces
