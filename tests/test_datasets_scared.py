@@ -335,3 +335,16 @@ def test_genuine_d8_frame_data_parses_exactly(shared_data: Path):
         from ride_vo.datasets.calibration import check_image_size
 
         assert check_image_size(c, (img.shape[1], img.shape[0]), path).image_size == (1280, 1024)
+
+
+def test_a_corrupt_archive_is_one_line_and_said_once(tmp_path):
+    """A scene_points.tar.gz that does not open: one line (tarfile's ReadError lists every
+    compression it tried on lines of its own), raised for the first frame only."""
+    from ride_vo.datasets.scared import _ScenePoints
+
+    (tmp_path / "scene_points.tar.gz").write_text("junk\n")
+    sp = _ScenePoints(tmp_path)
+    with pytest.raises(InputError, match="cannot read archive") as exc:
+        sp.get(0)
+    assert "\n" not in str(exc.value) and "not a tar archive, or truncated" in str(exc.value)
+    assert sp.get(1) is None  # the later frames: no depth, no second error

@@ -195,9 +195,15 @@ def _iter_frame_data_sources(data_dir: Path):
                         continue
                     yield int(m.group(1)), f"{tar_path}:{member.name}", fh.read()
         except (tarfile.TarError, EOFError, OSError) as exc:
-            raise InputError(
-                f"{tar_path}: cannot read archive ({type(exc).__name__}: {exc})"
-            ) from None
+            raise InputError(f"{tar_path}: cannot read archive ({archive_problem(exc)})") from None
+
+
+def archive_problem(exc: BaseException) -> str:
+    """One line for a tar archive that does not open: tarfile's ReadError lists every
+    compression it tried on lines of their own."""
+    if isinstance(exc, tarfile.ReadError):
+        return "not a tar archive, or truncated"
+    return " ".join(f"{type(exc).__name__}: {exc}".split())
 
 
 def _load_obj_points(path: Path) -> np.ndarray:
@@ -263,7 +269,12 @@ class _ScenePoints:
                         if m and member.isfile():
                             members[int(m.group(1))] = member
                 except (tarfile.TarError, EOFError, OSError) as exc:
-                    raise InputError(f"{self.tar_path}: cannot read archive ({exc})") from None
+                    # said once: the frames then have no scene points (not one warning each)
+                    self._members = {}
+                    raise InputError(
+                        f"{self.tar_path}: cannot read archive ({archive_problem(exc)}); "
+                        "no frame gets its depth from it"
+                    ) from None
             self._members = members
         return self._members
 
