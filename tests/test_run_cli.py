@@ -146,3 +146,9 @@ def test_a_run_stopped_by_bad_input_says_failed_in_its_summary(tmp_path, capsys)
     assert "too small for ride-p" in err and "Traceback" not in err
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "failed" and "too small for ride-p" in s["error"]
+
+
+def test_an_empty_preset_is_refused_not_taken_for_the_default(tmp_path, capsys):
+    root, _ = make_sequence(tmp_path / "s", n_frames=2)
+    assert main(["run", str(root), "--preset", "", "-o", str(tmp_path / "o"), "-q"]) == 2
+    assert "unknown tracker preset ''" in capsys.readouterr().err

@@ -59,9 +59,10 @@ def _methods_args(p: argparse.ArgumentParser, features: list[str], matchers: lis
         choices=["argmax", "continuous", "peak"],
         default=["argmax"],
         help="group alignment of the learned extractors: argmax (roll by the histogram's "
-        "argmax, default) and/or continuous (fractional shift by its first circular "
-        "harmonic); with both, every learned method is run in each mode "
-        "(labelled NAME[continuous] for continuous)",
+        "argmax, default), continuous (fractional shift by its first circular harmonic) "
+        "and/or peak (the argmax bin refined by a parabola through its neighbours, then "
+        "the same fractional shift); with several, every learned method is run in each "
+        "mode (labelled NAME[continuous], NAME[peak])",
     )
     p.add_argument(
         "--input-size",

@@ -217,7 +217,7 @@ def main(args: argparse.Namespace) -> int:
     cfg = (
         load_config(args.config)
         if args.config
-        else (preset(args.preset) if args.preset else TrackerConfig())
+        else (preset(args.preset) if args.preset is not None else TrackerConfig())
     )
     if getattr(args, "set", None):
         cfg = TrackerConfig.from_dict(parse_settings(args.set), base=cfg)
