@@ -524,6 +524,7 @@ def test_trajectory_header_states_columns_unit_order_and_segments(tmp_path):
     cfg = TrackerConfig(features="orb", record=False, min_inliers=100000)
     res = track(open_sequence(root), cfg, out)
     assert res.summary["n_segments"] == 4 and res.summary["tracking_losses"] == 3
+    assert "xyzw" in res.summary["conventions"]["quaternions"]  # summary.json says its units
     head = [ln for ln in (out / outputs.TRAJECTORY).read_text().splitlines() if ln[:1] == "#"]
     assert "timestamp tx ty tz qx qy qz qw (unit: m; seconds; quaternion order xyzw" in head[1]
     assert head[2].startswith("# 4 segments (tracking was lost 3 times)")

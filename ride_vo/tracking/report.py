@@ -10,6 +10,15 @@ import numpy as np
 
 from ride_vo.errors import RideVOError
 
+# what the numbers in summary.json (and the files beside it) are in
+CONVENTIONS = {
+    "lengths": "mm (trajectory.txt and keyframes.txt: m, TUM)",
+    "times": "s; ms_per_frame and the other *_ms values: ms",
+    "poses": "left camera-to-world T_wc; camera x right, y down, z forward",
+    "quaternions": "xyzw (TUM order, w last)",
+    "pixels": "(x, y) of the rectified left image",
+}
+
 
 def trajectory_accuracy(
     stamps: np.ndarray, poses: np.ndarray, gt_stamps: np.ndarray, gt_poses: np.ndarray
@@ -121,6 +130,7 @@ def build_summary(t: Any, final: bool) -> dict[str, Any]:
     timing = time_report(fr, loop_s, t.setup_s)
     out: dict[str, Any] = {
         "ride_vo_version": __version__,
+        "conventions": CONVENTIONS,
         "status": t.status if not final else ("finished" if t.status == "running" else t.status),
         "sequence": {
             "name": t.seq.name,
