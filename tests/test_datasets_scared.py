@@ -264,6 +264,10 @@ def test_bad_scared_inputs(tmp_path):
     (root / "data" / "frame_data.tar.gz").write_bytes(b"\x1f\x8b not really gzip")
     with pytest.raises(InputError, match=r"frame_data\.tar\.gz: cannot read archive"):
         open_sequence(root)
+    root3 = make_scared(tmp_path / "kf3", video=False, scene=None)
+    (root3 / "data" / "rgb.mp4").mkdir()  # not quietly the keyframe pair alone
+    with pytest.raises(InputError, match=r"rgb\.mp4: not a video file"):
+        open_sequence(root3)
     root2 = make_scared(tmp_path / "kf2", scene=None, yaml=False)
     c = calib()
     c.image_size = (2 * W, 2 * H)

@@ -40,9 +40,10 @@ _rule0 = re.compile(
     r"timestamp\s*=\s*frame[_ ]?(?:index|number)\s*\*\s*([0-9]*\.?[0-9]+(?:[eE][-+]?\d+)?)\s*s\b",
     re.IGNORECASE,
 )
-# an endoscope moves centimetres: a file read in metres whose positions reach further was
-# most likely written in mm without saying so (a warning, not an error)
-MAX_PLAUSIBLE_M = 10.0
+# an endoscope moves within a body cavity (tens of centimetres): a file read in metres whose
+# positions reach further than 1 m was most likely written in mm without saying so (a
+# warning, not an error)
+MAX_PLAUSIBLE_M = 1.0
 
 _unit = re.compile(r"unit\s*[:=]\s*(mm|millimet\w*|m|met\w*)\b", re.IGNORECASE)
 

@@ -334,6 +334,8 @@ class ScaredKeyframeSequence(Sequence):
         # frames: the stacked video, else the keyframe pair
         self.video: VideoFrames | None = None
         video_path = data_dir / "rgb.mp4"
+        if video_path.exists() and not video_path.is_file():  # not quietly the pair alone
+            raise InputError(f"{video_path}: not a video file (a folder?)")
         if video_path.is_file():
             self.video = VideoFrames(video_path)
             vw, vh = self.video.size
