@@ -560,3 +560,13 @@ def test_track_checks_its_arguments(tmp_path):
     # a path is opened as ride-vo run opens it
     res = track(str(root), cfg, tmp_path / "by_path", frames=[0, 2])
     assert res.summary["frames_processed"] == 2
+
+
+def test_learned_only_settings_on_classical_features_are_said(tmp_path, caplog):
+    root, _ = make_sequence(tmp_path / "seq", n_frames=2)
+    cfg = TrackerConfig(features="orb", record=False, precision="int8", alignment="peak")
+    with caplog.at_level("WARNING", logger="ride_vo"):
+        res = track(open_sequence(root), cfg, tmp_path / "out")
+    assert "precision int8 has no effect on orb" in caplog.text
+    assert "alignment peak has no effect on orb" in caplog.text
+    assert res.summary["features"]["model_file"] is None  # no network file runs for orb

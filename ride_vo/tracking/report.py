@@ -144,6 +144,7 @@ def build_summary(t: Any, final: bool) -> dict[str, Any]:
             "max_keypoints": t.cfg.max_keypoints,
             "matcher": t.frontend.match_method,
             "note": t.feat_note,
+            "model_file": t.model_file,
             "device": t.device,
             "precision": t.precision or None,
             "alignment": t.alignment or None,

@@ -96,9 +96,19 @@ class Tracker:
         self.alignment = extraction.resolve_alignment(cfg, self.feat_name)
         # the learned extractor's onnxruntime intra-op threads (0: onnxruntime's default)
         learned = self.feat_name in features.LEARNED
+        for key in ("precision", "alignment"):  # said, not silently ignored
+            v = (getattr(cfg, key) or "auto").lower()
+            if not learned and v != "auto":
+                log.warning(
+                    "%s %s has no effect on %s (learned features only)", key, v, self.feat_name
+                )
         self.onnx_threads = extraction.onnx_threads(cfg) if learned else 0
         opts = extraction.extractor_options(cfg, self.feat_name, self.input_size)
         self.extractor = features.load_extractor(self.feat_name, **opts)
+        # the file that runs (int8: <name>.int8.trunk.onnx, not the fp32 model the note names)
+        self.model_file = str(getattr(self.extractor, "model_path", "") or "") or None
+        if self.feat_note and self.model_file and self.precision == "int8":
+            self.feat_note += f", int8 ({Path(self.model_file).name})"
         extraction.quiet_session(self.extractor, cfg)
         method, mopts = extraction.matcher_for(cfg, self.feat_name)
         self.frontend = FrontEnd(cfg, self.K, method, mopts)
