@@ -17,6 +17,8 @@ CONVENTIONS = {
     "poses": "left camera-to-world T_wc; camera x right, y down, z forward",
     "quaternions": "xyzw (TUM order, w last)",
     "pixels": "(x, y) of the rectified left image",
+    "features.input_size": "the network input's longest side, px; null: the images' own size "
+    "(a native run, or a classical extractor)",
 }
 
 
