@@ -143,3 +143,16 @@ def test_real_laparoscopy_frames_and_video(shared_data: Path):
     vid = open_sequence(d / "endo.mp4", focal_px=900.0)
     assert len(vid) == 250 and vid.calibration.image_size == (1280, 720)
     assert vid[1].timestamp == pytest.approx(1 / 25)
+
+
+def test_loose_scared_frame_data_files_are_not_taken_for_a_monocular_folder(tmp_path):
+    import cv2
+    import numpy as np
+    import pytest
+
+    from ride_vo.errors import InputError
+
+    (tmp_path / "frame_data000000.json").write_text("{}")
+    cv2.imwrite(str(tmp_path / "frame_data000000_left.png"), np.zeros((8, 8), np.uint8))
+    with pytest.raises(InputError, match="loose SCARED frame_data files"):
+        detect_format(tmp_path)

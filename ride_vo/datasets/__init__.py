@@ -59,6 +59,12 @@ def detect_format(path: str | Path) -> str:
         or (p / "Left_Image.png").is_file()
     ):
         return "scared"
+    if any(p.glob("frame_data*.json")):  # not images of one camera: say what they are
+        raise InputError(
+            f"{p}: loose SCARED frame_data files (frame_data*.json beside their images), not "
+            "a sequence: open the keyframe folder they come from (its data/rgb.mp4, or "
+            "Left_Image.png + Right_Image.png, and data/frame_data/)"
+        )
     if list_images(p):
         return "mono"
     keyframes = sorted(q.name for q in p.glob("keyframe_*") if q.is_dir())
