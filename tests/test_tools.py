@@ -7,10 +7,13 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from ride_vo.errors import InputError
 
 TOOLS = Path(__file__).resolve().parents[1] / "tools"
 
@@ -98,8 +101,22 @@ def test_figures_rotation_merges_runs(tmp_path):
     assert out.stat().st_size > 1000
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"experiment": "pose", "results": {}}))
-    with pytest.raises(SystemExit, match="not a results.json"):
+    with pytest.raises(InputError, match="not a results.json"):
         tool.load_rotation_results(bad)
+
+
+def test_figures_rotation_and_runs_refuse_bad_input_with_exit_2(tmp_path, capsys):
+    tool = _load("figures")
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"experiment": "pose", "results": {}}))
+    assert tool.main(["rotation", str(bad), "-o", str(tmp_path / "c.png")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"figures rotation: {bad}: not a results.json of `ride-vo eval rotation`")
+    assert err.count("\n") == 1
+    missing = tmp_path / "missing"
+    assert tool.main(["runs", f"x={missing}", "-o", str(tmp_path / "r.png")]) == 2
+    assert capsys.readouterr().err == f"figures runs: {missing}/train.csv does not exist\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.json"]
 
 
 def test_figures_rrd_draws_a_run_recording_without_the_overlap_credit(tmp_path, monkeypatch):
@@ -183,7 +200,7 @@ def test_figures_runs_joins_folders_in_iteration_order(tmp_path):
         == 0
     )
     assert out.stat().st_size > 1000
-    with pytest.raises(SystemExit, match="does not exist"):
+    with pytest.raises(InputError, match="does not exist"):
         tool._run_logs(f"x={tmp_path / 'missing'}")
 
 
@@ -220,14 +237,16 @@ def test_pool_merges_earlier_runs_and_refuses_duplicates(bench, tmp_path, capsys
     assert [r["settings"] for r in d["rows"]] == [{}, {}, {"input_size": 0}, {"input_size": 0}]
     assert "| ride-t | geometric mean of 2 | 1.00 | 1.00 |" in capsys.readouterr().out
     # the same run found in two files is ambiguous, unless one file's rows are filtered out
-    with pytest.raises(SystemExit, match="ride-t on s1 is in both"):
-        bench.main(["--pool", sift, ride, ride, "--json", str(out)])
+    assert bench.main(["--pool", sift, ride, ride, "--json", str(out)]) == 2
+    assert capsys.readouterr().err == f"bench_tracker: ride-t on s1 is in both {ride} and {ride}\n"
     assert bench.main(["--pool", f"{sift}:sift", ride, f"{ride}:orb", "--json", str(out)]) == 0
     assert len(json.loads(out.read_text())["rows"]) == 4
     bad = tmp_path / "bad.json"
     bad.write_text("{}")
-    with pytest.raises(SystemExit, match="not a benchmark JSON"):
-        bench.main(["--pool", str(bad), "--json", str(out)])
+    capsys.readouterr()
+    assert bench.main(["--pool", str(bad), "--json", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"bench_tracker: {bad}: not a benchmark JSON (") and err.count("\n") == 1
 
 
 @pytest.mark.parametrize(
@@ -527,10 +546,21 @@ def test_swap_detector_crossed_rows_equal_own_rows_for_one_model(tmp_path, capsy
     keys = ("matches", "inliers_1px", "inliers_2px", "inliers_4px")
     assert rows[0]["matches"] > 50 and rows[0]["inliers_2px"] > 0.5 * rows[0]["matches"]
     assert all(tuple(r[k] for k in keys) == tuple(rows[0][k] for k in keys) for r in rows)
-    with pytest.raises(SystemExit, match="NAME=PATH"):
-        mod.main(["just-a-path.onnx"])
-    with pytest.raises(SystemExit, match="fewer than 2 images"):
-        mod.main([f"a={model}", "--images", str(tmp_path)])
+    cases = [
+        (["just-a-path.onnx"], "model 'just-a-path.onnx': expected NAME=PATH.onnx"),
+        ([f"a={model}", "--images", str(tmp_path)], f"{tmp_path}: fewer than 2 images in frames"),
+        ([f"a={model}", "--frames", "1to4"], "--frames '1to4': expected FIRST-LAST"),
+        (
+            [f"a={tmp_path / 'no.onnx'}", "--images", str(sample), "--frames", "1-2"],
+            f"model {tmp_path / 'no.onnx'}: no such file",
+        ),
+    ]
+    for argv, message in cases:
+        with pytest.raises(SystemExit) as e:
+            mod.main(argv)
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and err.startswith(f"swap_detector: {message}"), err
+        assert err.count("\n") == 1
 
 
 def test_synth_matches_transfer_errors_known_answer():
@@ -623,3 +653,66 @@ def test_synth_matches_scores_a_model_folder_as_the_shipped_weights_it_holds(tmp
     assert res[spec]["sequences"] == res["ride-p"]["sequences"]
     assert mod.main(["--features", f"sift@{tmp_path}"]) == 2
     assert mod.main(["--features", f"ride-p@{tmp_path / 'none'}"]) == 2
+
+
+def _exits(main, argv, capsys) -> tuple[int, str]:
+    """The exit code and stderr of a tool's main that stops with SystemExit."""
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    return e.value.code, capsys.readouterr().err
+
+
+def test_profile_extractor_refuses_bad_arguments_with_exit_2_and_no_onnx_with_3(
+    tmp_path, capsys, monkeypatch
+):
+    monkeypatch.setitem(sys.modules, "onnx", None)  # as if onnx were not installed
+    code, err = _exits(_load("profile_extractor").main, [], capsys)
+    assert code == 3 and err.startswith("profile_extractor: onnx is not installed (")
+    monkeypatch.undo()
+    pytest.importorskip("onnx")
+    mod = _load("profile_extractor")
+    missing = tmp_path / "no.onnx"
+    for argv, message in (
+        (["--model", str(missing)], f"{missing}: no such file"),
+        (["--size", "big"], "--size 'big': expected W x H, e.g. 320x256"),
+        (["--runs", "0"], "--runs 0: must be at least 1"),
+    ):
+        assert _exits(mod.main, argv, capsys) == (2, f"profile_extractor: {message}\n")
+
+
+def test_bench_train_step_refuses_bad_arguments_with_exit_2(tmp_path, capsys):
+    pytest.importorskip("torch")  # the tool and the training settings it checks need it
+    pytest.importorskip("e2cnn")
+    mod = _load("bench_train_step")
+    state = tmp_path / "last.pt"
+    assert _exits(mod.main, [str(state)], capsys) == (
+        2,
+        f"bench_train_step: {state} does not exist\n",
+    )
+    state.write_bytes(b"")  # checked before any worker loads it
+    cases = [
+        (
+            ["--set", "bogus=1"],
+            "--set 'bogus=1': expected KEY=VALUE with a training setting as KEY",
+        ),
+        (["--baseline", str(tmp_path)], f"{tmp_path} holds no ride_vo/ package"),
+        (["--data", str(tmp_path / "nope")], f"--data {tmp_path / 'nope'}: no such file or folder"),
+    ]
+    for argv, message in cases:
+        assert _exits(mod.main, [str(state), *argv], capsys) == (
+            2,
+            f"bench_train_step: {message}\n",
+        )
+    assert not (tmp_path / "work").exists()
+
+
+def test_bench_matching_refuses_bad_arguments_with_exit_2(tmp_path, capsys):
+    mod = _load("bench_matching")
+    cases = [
+        (["--images", str(tmp_path / "nope")], f"--images {tmp_path / 'nope'} is not a folder"),
+        (["--images", str(tmp_path), "--baseline", str(tmp_path)],
+         f"--baseline {tmp_path} holds no ride_vo/ package"),
+        (["--images", str(tmp_path), "--reps", "0"], "--reps 0: must be at least 1"),
+    ]  # fmt: skip
+    for argv, message in cases:
+        assert _exits(mod.main, argv, capsys) == (2, f"bench_matching: {message}\n")

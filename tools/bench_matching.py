@@ -23,6 +23,7 @@ import platform
 import subprocess
 import sys
 from pathlib import Path
+from typing import NoReturn
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -50,6 +51,12 @@ print(json.dumps({"module": m.__file__, "cpu_ms": statistics.median(cpu),
 """
 
 
+def fail(msg: str) -> NoReturn:
+    """A bad argument: one line on stderr and exit 2 (the CLI's code for bad input)."""
+    print(f"bench_matching: {msg}", file=sys.stderr)
+    raise SystemExit(2)
+
+
 def run_tree(src: Path, args: argparse.Namespace) -> dict:
     env = dict(os.environ, PYTHONPATH=str(src))
     cmd = [sys.executable, "-c", WORKER, str(args.images.resolve()), str(args.first), str(args.pairs),
@@ -64,7 +71,7 @@ def run_tree(src: Path, args: argparse.Namespace) -> dict:
     return res
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--baseline", type=Path, default=None, help="a tree holding ride_vo/")
     ap.add_argument("--images", type=Path, default=REPO.parent / "shared/data/scared_d9_640/left")
@@ -74,11 +81,14 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--json", type=Path, default=None)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     if not args.images.is_dir():
-        sys.exit(f"bench_matching: --images {args.images} is not a folder")
+        fail(f"--images {args.images} is not a folder")
     if args.baseline is not None and not (args.baseline / "ride_vo").is_dir():
-        sys.exit(f"bench_matching: --baseline {args.baseline} holds no ride_vo/ package")
+        fail(f"--baseline {args.baseline} holds no ride_vo/ package")
+    for name in ("pairs", "reps"):
+        if getattr(args, name) < 1:
+            fail(f"--{name} {getattr(args, name)}: must be at least 1")
     trees = [("current", REPO)] + ([("baseline", args.baseline)] if args.baseline else [])
     rows = []
     for rnd in range(args.rounds):

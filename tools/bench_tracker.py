@@ -211,8 +211,10 @@ def pool_rows(paths: list[str]) -> list[dict]:
     """The rows of several benchmark JSONs, each tagged with its file, settings and weights.
 
     ``PATH:FEAT[,FEAT...]`` takes only those feature types' rows from PATH. A (features,
-    sequence) pair found twice is ambiguous and refused (SystemExit).
+    sequence) pair found twice is ambiguous and refused (InputError).
     """
+    from ride_vo.errors import InputError
+
     rows: list[dict] = []
     seen: dict[tuple[str, str], str] = {}
     for spec in paths:
@@ -224,15 +226,13 @@ def pool_rows(paths: list[str]) -> list[dict]:
             d = json.loads(Path(path).read_text())
             file_rows = d["rows"]
         except (OSError, ValueError, KeyError, TypeError) as e:
-            raise SystemExit(f"bench_tracker: {path}: not a benchmark JSON ({e})") from None
+            raise InputError(f"{path}: not a benchmark JSON ({e})") from None
         for r in file_rows:
             if only is not None and r["features"] not in only:
                 continue
             key = (r["features"], r["sequence"])
             if key in seen:
-                raise SystemExit(
-                    f"bench_tracker: {key[0]} on {key[1]} is in both {seen[key]} and {path}"
-                )
+                raise InputError(f"{key[0]} on {key[1]} is in both {seen[key]} and {path}")
             seen[key] = path
             rows.append(
                 dict(r, pooled_from=spec, settings=d.get("settings"), model_dir=d.get("model_dir"))
@@ -328,7 +328,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.work is None:
         args.work = str(REPO / "runs" / "bench")
     if args.pool:
-        return pool(args.pool, Path(args.json or Path(args.work) / "tracker.json"), argv)
+        from ride_vo.errors import RideVOError
+
+        try:
+            return pool(args.pool, Path(args.json or Path(args.work) / "tracker.json"), argv)
+        except RideVOError as e:
+            print(f"bench_tracker: {e}", file=sys.stderr)
+            return e.exit_code
     logging.basicConfig(level=logging.WARNING)
     if args.model_dir:
         os.environ["RIDE_VO_MODEL_DIR"] = str(Path(args.model_dir).resolve())

@@ -20,10 +20,17 @@ import statistics
 import subprocess
 import sys
 from pathlib import Path
+from typing import NoReturn
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # also when run by runpy (workers)
 from bench_train_precision import TRAIN_DATA  # noqa: E402  (tools/train.sh's sources)
+
+
+def fail(msg: str) -> NoReturn:
+    """A bad argument: one line on stderr and exit 2 (the CLI's code for bad input)."""
+    print(f"bench_train_step: {msg}", file=sys.stderr)
+    raise SystemExit(2)
 
 
 def worker(state: str, steps: int, data: list[str], work: Path, over: list[str]) -> None:
@@ -96,7 +103,7 @@ def run_tree(
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -120,21 +127,28 @@ def main() -> None:
     )
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--json", type=Path)
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     if not Path(a.state).is_file():
-        raise SystemExit(f"bench_train_step: {a.state} does not exist")
+        fail(f"{a.state} does not exist")
     if a.worker:
         worker(a.state, a.steps, a.data, a.work, a.set)
         return
+    from ride_vo.errors import InputError
+    from ride_vo.ride.train.data import parse_source
     from ride_vo.ride.train.trainer import TrainConfig
 
     for item in a.set:
         if "=" not in item or item.split("=", 1)[0] not in TrainConfig.__dataclass_fields__:
-            raise SystemExit(
-                f"bench_train_step: --set {item!r}: expected KEY=VALUE with a training setting as KEY"
-            )
+            fail(f"--set {item!r}: expected KEY=VALUE with a training setting as KEY")
     if a.baseline is not None and not (a.baseline / "ride_vo" / "__init__.py").is_file():
-        raise SystemExit(f"bench_train_step: {a.baseline} holds no ride_vo/ package")
+        fail(f"{a.baseline} holds no ride_vo/ package")
+    for spec in a.data:  # the workers read them from the repository (their cwd)
+        try:
+            path = ROOT / parse_source(spec).path
+        except InputError as e:
+            fail(str(e))
+        if not path.exists():
+            fail(f"--data {spec}: no such file or folder")
     trees = {"current": None} | ({"baseline": a.baseline} if a.baseline else {})
     rows, losses = [], {}
     for r in range(a.rounds):

@@ -43,13 +43,15 @@ sys.path.insert(0, str(REPO))
 
 def load_rotation_results(path: Path) -> dict:
     """results.json of `eval rotation` -> {method: {"per_angle": {angle: {eps: mma}}, "mma": ...}}."""
+    from ride_vo.errors import InputError
+
     try:
         d = json.loads(Path(path).read_text())
         res = d["results"]
         if d.get("experiment") != "rotation":
             raise KeyError("experiment")
     except (OSError, ValueError, KeyError) as e:
-        raise SystemExit(f"{path}: not a results.json of `ride-vo eval rotation` ({e})") from None
+        raise InputError(f"{path}: not a results.json of `ride-vo eval rotation` ({e})") from None
 
     def floats(m: dict) -> dict:
         return {float(k): v for k, v in m.items()}
@@ -307,6 +309,7 @@ def synthetic_vs_real(args: argparse.Namespace) -> int:
 
 def _run_logs(spec: str) -> tuple[str, dict[str, list[float]], dict[str, list[float]]]:
     """'LABEL=DIR+DIR' -> (label, train rows, val rows), the folders joined by iteration."""
+    from ride_vo.errors import InputError
     from ride_vo.ride.train.plots import _read
 
     label, _, dirs = spec.rpartition("=")
@@ -315,7 +318,7 @@ def _run_logs(spec: str) -> tuple[str, dict[str, list[float]], dict[str, list[fl
     last_tr = last_va = -1.0
     for d in dirs.split("+"):
         if not (Path(d) / "train.csv").exists():
-            raise SystemExit(f"figures.py runs: {d}/train.csv does not exist")
+            raise InputError(f"{d}/train.csv does not exist")
         for rows, acc, key in (
             (_read(Path(d) / "train.csv"), tr, "t"),
             (_read(Path(d) / "val.csv"), va, "v"),

@@ -22,12 +22,18 @@ import argparse
 import collections
 import json
 import os
+import sys
 import time
 from pathlib import Path
+from typing import NoReturn
 
 import numpy as np
-import onnx
 import onnxruntime as ort
+
+try:
+    import onnx
+except ImportError:  # not a core dependency (the train and gpu extras have it)
+    onnx = None
 
 from ride_vo.features import packaged_model_dir
 
@@ -57,6 +63,12 @@ def conv_macs_per_pixel(model: Path) -> dict[str, int]:
     return out
 
 
+def fail(msg: str, code: int = 2) -> NoReturn:
+    """One line on stderr and the CLI's exit codes: 2 bad input, 3 not available."""
+    print(f"profile_extractor: {msg}", file=sys.stderr)
+    raise SystemExit(code)
+
+
 def _shown(path: Path) -> str:
     """A model path as the JSON records it: relative to the repository when inside it."""
     repo = Path(__file__).resolve().parents[1]
@@ -72,15 +84,17 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
+    if onnx is None:
+        fail("onnx is not installed (pip install onnx; it reads the convolutions' sizes)", 3)
     model = Path(args.model)
-    if not model.is_file():
-        raise SystemExit(f"profile_extractor: {model}: no such file")
+    if not model.is_file():  # the shipped default missing is "not available" (exit 3)
+        fail(f"{model}: no such file", 3 if args.model == ap.get_default("model") else 2)
     try:
         w, h = (int(v) for v in args.size.lower().split("x"))
     except ValueError:
-        raise SystemExit(
-            f"profile_extractor: --size {args.size!r}: expected W x H, e.g. 320x256"
-        ) from None
+        fail(f"--size {args.size!r}: expected W x H, e.g. 320x256")
+    if args.runs < 1:
+        fail(f"--runs {args.runs}: must be at least 1")
     so = ort.SessionOptions()
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.intra_op_num_threads = args.threads

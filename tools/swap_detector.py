@@ -26,6 +26,7 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import NoReturn
 
 import cv2
 import numpy as np
@@ -34,12 +35,20 @@ REPO = Path(__file__).resolve().parents[1]
 THRESHOLDS_PX = (1.0, 2.0, 4.0)
 
 
+def fail(msg: str, code: int = 2) -> NoReturn:
+    """One line on stderr and the CLI's exit codes: 2 bad input, 3 not available."""
+    print(f"swap_detector: {msg}", file=sys.stderr)
+    raise SystemExit(code)
+
+
 def parse_models(items: list[str]) -> dict[str, Path]:
     out: dict[str, Path] = {}
     for it in items:
         name, sep, path = it.partition("=")
         if not sep or not name or not path:
-            raise SystemExit(f"swap_detector: model {it!r}: expected NAME=PATH.onnx")
+            fail(f"model {it!r}: expected NAME=PATH.onnx")
+        if not Path(path).is_file():  # before RideExtractor, which asks for its sidecar first
+            fail(f"model {path}: no such file")
         out[name] = Path(path)
     return out
 
@@ -51,7 +60,7 @@ def network_outputs(ex, image: np.ndarray) -> dict:
     x, image_size, net_size = ex.preprocess(image)
     outs = dict(zip(ex.outputs, ex.run_network(x)))
     if "trunk" not in outs:
-        raise SystemExit(f"swap_detector: {ex.model_path} is not a trunk/head split")
+        fail(f"{ex.model_path} is not a trunk/head split")
     r, c, v = select_keypoints(
         outs["score"][0, 0], ex.max_keypoints, ex.nms_radius, ex.border_margin,
         ex.score_threshold,
@@ -109,21 +118,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     sys.path.insert(0, str(REPO))
-    from ride_vo.errors import InputError
+    from ride_vo.errors import RideVOError
     from ride_vo.features.ride import RideExtractor
 
     models = parse_models(args.models)
     try:
         a, b = (int(v) for v in args.frames.split("-"))
     except ValueError:
-        raise SystemExit(f"swap_detector: --frames {args.frames!r}: expected FIRST-LAST") from None
+        fail(f"--frames {args.frames!r}: expected FIRST-LAST")
     d = Path(args.images)
     files = (
         sorted(p for p in d.iterdir() if p.suffix.lower() in (".jpg", ".png")) if d.is_dir() else []
     )
     files = files[a - 1 : b]
     if len(files) < 2:
-        raise SystemExit(f"swap_detector: {d}: fewer than 2 images in frames {args.frames}")
+        fail(f"{d}: fewer than 2 images in frames {args.frames}")
     images = [cv2.imread(str(p)) for p in files]
     try:
         exs = {
@@ -136,8 +145,8 @@ def main(argv: list[str] | None = None) -> int:
             )  # fmt: skip
             for n, p in models.items()
         }
-    except InputError as exc:
-        raise SystemExit(f"swap_detector: {exc}") from None
+    except RideVOError as exc:
+        fail(str(exc), exc.exit_code)
     combos = [(k, d) for k in exs for d in exs if not args.no_cross or k == d]
     # image by image, so that only one image's trunks are held (a trunk is ~16 MB at 320 px)
     feats: dict[tuple[str, str], list] = {c: [] for c in combos}
