@@ -546,6 +546,11 @@ def test_swap_detector_crossed_rows_equal_own_rows_for_one_model(tmp_path, capsy
     keys = ("matches", "inliers_1px", "inliers_2px", "inliers_4px")
     assert rows[0]["matches"] > 50 and rows[0]["inliers_2px"] > 0.5 * rows[0]["matches"]
     assert all(tuple(r[k] for k in keys) == tuple(rows[0][k] for k in keys) for r in rows)
+    bad = tmp_path / "bad"  # three images, the second truncated
+    bad.mkdir()
+    for i, src in enumerate(sorted(sample.iterdir())[:3]):
+        data = src.read_bytes()
+        (bad / src.name).write_bytes(data[:200] if i == 1 else data)
     cases = [
         (["just-a-path.onnx"], "model 'just-a-path.onnx': expected NAME=PATH.onnx"),
         ([f"a={model}", "--images", str(tmp_path)], f"{tmp_path}: fewer than 2 images in frames"),
@@ -554,6 +559,8 @@ def test_swap_detector_crossed_rows_equal_own_rows_for_one_model(tmp_path, capsy
             [f"a={tmp_path / 'no.onnx'}", "--images", str(sample), "--frames", "1-2"],
             f"model {tmp_path / 'no.onnx'}: no such file",
         ),
+        ([f"a={model}", "--frames", "0-4"], "--frames '0-4': expected 1 <= FIRST <= LAST"),
+        ([f"a={model}", "--images", str(bad), "--frames", "1-3"], f"{bad}: 1 images do not"),
     ]
     for argv, message in cases:
         with pytest.raises(SystemExit) as e:

@@ -126,6 +126,8 @@ def main(argv: list[str] | None = None) -> int:
         a, b = (int(v) for v in args.frames.split("-"))
     except ValueError:
         fail(f"--frames {args.frames!r}: expected FIRST-LAST")
+    if not 1 <= a <= b:
+        fail(f"--frames {args.frames!r}: expected 1 <= FIRST <= LAST (1-based)")
     d = Path(args.images)
     files = (
         sorted(p for p in d.iterdir() if p.suffix.lower() in (".jpg", ".png")) if d.is_dir() else []
@@ -134,6 +136,9 @@ def main(argv: list[str] | None = None) -> int:
     if len(files) < 2:
         fail(f"{d}: fewer than 2 images in frames {args.frames}")
     images = [cv2.imread(str(p)) for p in files]
+    unreadable = [p.name for p, im in zip(files, images) if im is None]
+    if unreadable:
+        fail(f"{d}: {len(unreadable)} images do not decode ({', '.join(unreadable[:3])})")
     try:
         exs = {
             n: RideExtractor(
