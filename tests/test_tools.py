@@ -720,6 +720,9 @@ def test_bench_matching_refuses_bad_arguments_with_exit_2(tmp_path, capsys):
         (["--images", str(tmp_path), "--baseline", str(tmp_path)],
          f"--baseline {tmp_path} holds no ride_vo/ package"),
         (["--images", str(tmp_path), "--reps", "0"], "--reps 0: must be at least 1"),
+        (["--images", str(tmp_path), "--first", "-1"], "--first -1: must be at least 0"),
+        (["--images", str(tmp_path), "--first", "0", "--pairs", "3"],
+         f"--images {tmp_path} holds 0 images: --first 0 --pairs 3 needs 4"),
     ]  # fmt: skip
     for argv, message in cases:
         assert _exits(mod.main, argv, capsys) == (2, f"bench_matching: {message}\n")

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import NoReturn
 
 REPO = Path(__file__).resolve().parents[1]
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")  # the images the worker lists
 
 WORKER = r"""
 import json, statistics, sys, time
@@ -89,6 +90,14 @@ def main(argv: list[str] | None = None) -> None:
     for name in ("pairs", "reps"):
         if getattr(args, name) < 1:
             fail(f"--{name} {getattr(args, name)}: must be at least 1")
+    if args.first < 0:
+        fail(f"--first {args.first}: must be at least 0")
+    n = sum(p.suffix.lower() in IMAGE_SUFFIXES for p in args.images.iterdir())  # as the worker
+    if n < args.first + args.pairs + 1:
+        fail(
+            f"--images {args.images} holds {n} images: --first {args.first} --pairs "
+            f"{args.pairs} needs {args.first + args.pairs + 1}"
+        )
     trees = [("current", REPO)] + ([("baseline", args.baseline)] if args.baseline else [])
     rows = []
     for rnd in range(args.rounds):
