@@ -247,6 +247,10 @@ def test_pool_merges_earlier_runs_and_refuses_duplicates(bench, tmp_path, capsys
     assert bench.main(["--pool", str(bad), "--json", str(out)]) == 2
     err = capsys.readouterr().err
     assert err.startswith(f"bench_tracker: {bad}: not a benchmark JSON (") and err.count("\n") == 1
+    bad.write_text('{"rows": [{"sequence": "s1"}]}')  # a row without its features
+    assert bench.main(["--pool", str(bad), "--json", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err == f"bench_tracker: {bad}: not a benchmark JSON (rows without features / sequence)\n"
 
 
 @pytest.mark.parametrize(

@@ -227,6 +227,10 @@ def pool_rows(paths: list[str]) -> list[dict]:
             file_rows = d["rows"]
         except (OSError, ValueError, KeyError, TypeError) as e:
             raise InputError(f"{path}: not a benchmark JSON ({e})") from None
+        if not isinstance(file_rows, list) or not all(
+            isinstance(r, dict) and {"features", "sequence"} <= set(r) for r in file_rows
+        ):
+            raise InputError(f"{path}: not a benchmark JSON (rows without features / sequence)")
         for r in file_rows:
             if only is not None and r["features"] not in only:
                 continue
