@@ -8,6 +8,7 @@ tracker) is one new module, no edit elsewhere.
 
 from __future__ import annotations
 
+import argparse
 import importlib
 import pkgutil
 from pathlib import Path
@@ -42,3 +43,15 @@ def check_writable(path: Path, flag: str, action: str) -> None:
         raise InputError(
             f"{action}: {flag} {path}: cannot write there ({e.strerror or e})"
         ) from None
+
+
+def at_least_1(text: str, why: str = "") -> int:
+    """argparse ``type=`` for a count of at least 1 (``why``: what it counts, for the
+    message)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{v}: must be at least 1{f' ({why})' if why else ''}")
+    return v

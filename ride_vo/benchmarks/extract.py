@@ -31,6 +31,8 @@ from typing import Any
 
 import numpy as np
 
+from ride_vo.benchmarks import at_least_1
+
 HELP = "feature extraction speed (torch, onnxruntime fp32/int8, SIFT, ORB) and int8 MMA cost"
 
 REPO = Path(__file__).resolve().parents[2]
@@ -53,16 +55,6 @@ def _sizes(text: str) -> list[tuple[int, int]]:
     if not sizes:
         raise argparse.ArgumentTypeError("expected a comma list of WxH, e.g. 640x512,320x256")
     return sizes
-
-
-def _at_least_1(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"{v}: must be at least 1")
-    return v
 
 
 def _numbers(kind: type):
@@ -89,11 +81,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--sizes", type=_sizes, default="640x512,320x256", help="comma list of WxH input sizes"
     )
     p.add_argument(
-        "--reps", type=_at_least_1, default=3, help="timed repetitions after 1 warm-up (default 3)"
+        "--reps", type=at_least_1, default=3, help="timed repetitions after 1 warm-up (default 3)"
     )
     p.add_argument(
         "--threads",
-        type=_at_least_1,
+        type=at_least_1,
         default=None,
         help="threads for torch/onnxruntime (default: all cores)",
     )
@@ -105,7 +97,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--calib-frames",
-        type=_at_least_1,
+        type=at_least_1,
         default=8,
         help="int8 calibration frames, spread over frames 1-100 (default 8)",
     )
@@ -128,7 +120,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--mma-size", type=_size, default=(320, 256), help="MMA image WxH (default 320x256)"
     )
     p.add_argument(
-        "--mma-keypoints", type=_at_least_1, default=2000, help="top-k for the MMA (default 2000)"
+        "--mma-keypoints", type=at_least_1, default=2000, help="top-k for the MMA (default 2000)"
     )
     p.add_argument(
         "--model-dir",

@@ -25,6 +25,8 @@ import os
 import platform
 from pathlib import Path
 
+from ride_vo.benchmarks import at_least_1
+
 HELP = "end-to-end tracker frames per second per feature method and input size"
 
 
@@ -99,13 +101,7 @@ def _frames(text: str) -> tuple[int, int]:
 
 
 def _repeat(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"{v}: must be at least 1 (runs of every row)")
-    return v
+    return at_least_1(text, "runs of every row")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -398,17 +398,32 @@ def pose_benchmark(
     """
     thresholds = [float(t) for t in thresholds]
     out = {} if results is None else results
+    by_feature_group(
+        methods,
+        out,
+        lambda ms, rows: _pose_rows(pairs, ms, rows, group, progress, threshold_px),
+        lambda rs, complete: _pose_result(rs, thresholds, complete),
+    )
+    return out
+
+
+def by_feature_group(methods: Sequence, out: dict, run, result) -> None:
+    """Run ``methods`` one feature group at a time (:func:`feature_groups`): ``run(group,
+    rows)`` fills ``rows`` (label -> per-pair entries) and ``result(entries, complete)``
+    turns one method's entries into its entry of ``out``. A method's entry lands when its
+    group is done; on KeyboardInterrupt (Ctrl-C, SIGTERM) the stopped group's methods get an
+    entry over the pairs they completed (``complete`` False) before it propagates. ``out``
+    ends in the order of ``methods``."""
     for ms in feature_groups(methods):
         rows: dict[str, list[dict]] = {m.label: [] for m in ms}
         try:
-            _pose_rows(pairs, ms, rows, group, progress, threshold_px)
+            run(ms, rows)
         except KeyboardInterrupt:
-            out.update({k: _pose_result(rs, thresholds, False) for k, rs in rows.items() if rs})
+            out.update({k: result(rs, False) for k, rs in rows.items() if rs})
             raise
-        out.update({k: _pose_result(rs, thresholds, True) for k, rs in rows.items()})
+        out.update({k: result(rs, True) for k, rs in rows.items()})
     ordered = {m.label: out.pop(m.label) for m in methods}
     out.update(ordered)  # in the order given
-    return out
 
 
 def feature_groups(methods: Sequence) -> list[list]:

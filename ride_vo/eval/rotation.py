@@ -163,19 +163,16 @@ def rotation_benchmark(
     """
     angles = [float(a) for a in angles]
     eps = [float(e) for e in eps]
-    from ride_vo.eval.pose import feature_groups
+    from ride_vo.eval.pose import by_feature_group
 
     out = {} if results is None else results
-    for ms in feature_groups(methods):
-        pairs_of: dict[str, list[dict]] = {m.label: [] for m in ms}
-        try:
-            _rotation_pairs(images, ms, angles, eps, pairs_of, progress)
-        except KeyboardInterrupt:
-            out.update({k: _rotation_result(ps, eps, False) for k, ps in pairs_of.items() if ps})
-            raise
-        out.update({k: _rotation_result(ps, eps, True, angles) for k, ps in pairs_of.items()})
-    ordered = {m.label: out.pop(m.label) for m in methods}
-    out.update(ordered)  # in the order given
+    by_feature_group(
+        methods,
+        out,
+        lambda ms, pairs_of: _rotation_pairs(images, ms, angles, eps, pairs_of, progress),
+        # a stopped method's per-angle table covers the angles it reached (no ``angles``)
+        lambda ps, complete: _rotation_result(ps, eps, complete, angles if complete else None),
+    )
     return out
 
 
