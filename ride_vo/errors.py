@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
+from typing import NoReturn
 
 
 class RideVOError(Exception):
@@ -43,3 +45,10 @@ def read_text(path: str | Path, what: str = "file") -> str:
             f"{p}: not a text {what} (byte 0x{data[e.start]:02x} at offset {e.start} is not "
             "UTF-8 text)"
         ) from None
+
+
+def exit_with(prog: str, msg: str, code: int = 2) -> NoReturn:
+    """For scripts without ride-vo's CLI around them (``tools/``): ``prog: msg`` as one line
+    on stderr and exit ``code`` (the CLI's codes: 2 bad input, 3 not available)."""
+    print(f"{prog}: {msg}", file=sys.stderr)
+    raise SystemExit(code)

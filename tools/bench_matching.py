@@ -17,13 +17,15 @@ writes the rows to --json.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
 import subprocess
 import sys
 from pathlib import Path
-from typing import NoReturn
+
+from ride_vo.errors import exit_with
 
 REPO = Path(__file__).resolve().parents[1]
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")  # the images the worker lists
@@ -52,10 +54,7 @@ print(json.dumps({"module": m.__file__, "cpu_ms": statistics.median(cpu),
 """
 
 
-def fail(msg: str) -> NoReturn:
-    """A bad argument: one line on stderr and exit 2 (the CLI's code for bad input)."""
-    print(f"bench_matching: {msg}", file=sys.stderr)
-    raise SystemExit(2)
+fail = functools.partial(exit_with, "bench_matching")  # one line on stderr, exit 2 (or code)
 
 
 def run_tree(src: Path, args: argparse.Namespace) -> dict:

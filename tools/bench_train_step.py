@@ -14,23 +14,21 @@ Prints a table and writes JSON with --json.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import statistics
 import subprocess
 import sys
 from pathlib import Path
-from typing import NoReturn
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # also when run by runpy (workers)
 from bench_train_precision import TRAIN_DATA  # noqa: E402  (tools/train.sh's sources)
 
+from ride_vo.errors import exit_with  # noqa: E402
 
-def fail(msg: str) -> NoReturn:
-    """A bad argument: one line on stderr and exit 2 (the CLI's code for bad input)."""
-    print(f"bench_train_step: {msg}", file=sys.stderr)
-    raise SystemExit(2)
+fail = functools.partial(exit_with, "bench_train_step")  # one line on stderr, exit 2 (or code)
 
 
 def worker(state: str, steps: int, data: list[str], work: Path, over: list[str]) -> None:

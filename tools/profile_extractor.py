@@ -20,12 +20,11 @@ from __future__ import annotations
 
 import argparse
 import collections
+import functools
 import json
 import os
-import sys
 import time
 from pathlib import Path
-from typing import NoReturn
 
 import numpy as np
 import onnxruntime as ort
@@ -35,6 +34,7 @@ try:
 except ImportError:  # not a core dependency (the train and gpu extras have it)
     onnx = None
 
+from ride_vo.errors import exit_with
 from ride_vo.features import packaged_model_dir
 
 CONV_OPS = ("Conv", "QLinearConv", "FusedConv", "NchwcConv", "ConvInteger")
@@ -63,10 +63,7 @@ def conv_macs_per_pixel(model: Path) -> dict[str, int]:
     return out
 
 
-def fail(msg: str, code: int = 2) -> NoReturn:
-    """One line on stderr and the CLI's exit codes: 2 bad input, 3 not available."""
-    print(f"profile_extractor: {msg}", file=sys.stderr)
-    raise SystemExit(code)
+fail = functools.partial(exit_with, "profile_extractor")  # one line on stderr, exit 2 (or code)
 
 
 def _shown(path: Path) -> str:

@@ -22,23 +22,23 @@ same border and group order; fp32, one onnxruntime thread.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
 from pathlib import Path
-from typing import NoReturn
 
 import cv2
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+from ride_vo.errors import exit_with  # noqa: E402
+
 THRESHOLDS_PX = (1.0, 2.0, 4.0)
 
 
-def fail(msg: str, code: int = 2) -> NoReturn:
-    """One line on stderr and the CLI's exit codes: 2 bad input, 3 not available."""
-    print(f"swap_detector: {msg}", file=sys.stderr)
-    raise SystemExit(code)
+fail = functools.partial(exit_with, "swap_detector")  # one line on stderr, exit 2 (or code)
 
 
 def parse_models(items: list[str]) -> dict[str, Path]:
@@ -117,7 +117,6 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
-    sys.path.insert(0, str(REPO))
     from ride_vo.errors import RideVOError
     from ride_vo.features.ride import RideExtractor
 
